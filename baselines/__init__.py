@@ -1,0 +1,1 @@
+"""Baselines reimplemented on the shared contract of `metacard.core`."""

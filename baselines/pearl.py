@@ -1,0 +1,142 @@
+"""PEARL (Rakelly et al., ICML 2019) on the shared contract.
+
+Reference: katerakelly/oyster@44e20fd, `rlkit/torch/sac/sac.py::_take_step` and
+`rlkit/torch/sac/agent.py` (see ../shared/reference/algorithms.md §1–2, docs/methods/pearl.md).
+SAC v1 as in oyster: twin Q, a state-value network V with a Polyak target, α = 1 with
+reward scaling. The encoder learns from the Q (Bellman) loss and the KL term only.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from metacard.core.acting import SetEncoderAgent
+from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
+from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
+from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
+from metacard.core.nets import MLP, EnsembleMLP, TanhGaussianPolicy
+from metacard.core.sac import bellman_target, policy_loss, repeat_per_task, soft_update
+from metacard.core.types import TrainBatch
+
+
+@dataclass(frozen=True)
+class PEARLConfig:
+    net: NetConfig = field(default_factory=NetConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+@dataclass(frozen=True)
+class PEARLCriticLosses:
+    q: Tensor  # Σ_j mean((Q_j(s, a, z) − y)²), y = scale·r + (1 − d)·γ·V̄(s', z)
+    kl: Tensor  # kl_weight · Σ_tasks KL(q(z|c) ‖ N(0, I))
+    q_mean: Tensor  # mean Q prediction, for logging
+
+
+@dataclass(frozen=True)
+class PEARLActorLosses:
+    v: Tensor  # mean((V(s, z̄) − [min_j Q_j(s, ã, z̄) − log π(ã|s, z̄)])²)
+    policy: Tensor  # mean(log π(ã|s, z̄) − min_j Q_j(s, ã, z̄)) + rlkit regularisers
+    log_pi_mean: Tensor
+
+
+class PEARLAgent(SetEncoderAgent):
+    def __init__(self, cfg: PEARLConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
+        self.cfg = cfg
+        self.latent_dim = cfg.encoder.latent_dim
+        self.data_spec = cfg.data.spec()
+        self.use_next_obs = cfg.encoder.use_next_obs
+        self.generator = generator
+        z, h = cfg.encoder.latent_dim, cfg.net.hidden
+        self.encoder = ProductOfGaussiansEncoder(
+            context_dim(obs_dim, act_dim, self.use_next_obs), z, cfg.encoder.hidden, cfg.encoder.information_bottleneck
+        )
+        self.policy = TanhGaussianPolicy(obs_dim + z, h, act_dim)
+        self.qf = EnsembleMLP(2, obs_dim + act_dim + z, h, 1)
+        self.vf = MLP(obs_dim + z, h, 1)
+        self.target_vf = copy.deepcopy(self.vf).requires_grad_(False)
+        lr = cfg.net.lr
+        self.optimizers = {
+            name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr) for name in ("encoder", "policy", "qf", "vf")
+        }
+
+    def critic_losses(self, batch: TrainBatch) -> tuple[PEARLCriticLosses, Tensor]:
+        """Q and KL losses, and z per RL transition [T*B, Z] (reparameterised, not detached)."""
+        sac = self.cfg.sac
+        belief, z_task = self.encode(batch.context)
+        rl = batch.rl.flat()  # [T*B, *]
+        z = repeat_per_task(z_task, self.data_spec.batch_size)
+        q_pred = self.qf(torch.cat([rl.obs, rl.act, z], -1))  # [2, T*B, 1]; z kept: the Bellman error trains q(z|c)
+        with torch.no_grad():
+            v_next = self.target_vf(torch.cat([rl.next_obs, z], -1))
+            y = bellman_target(rl.rew, rl.terminated, v_next, sac.reward_scale, sac.discount)
+        q_loss = (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+        kl = (
+            self.cfg.encoder.kl_weight * belief.kl_to_standard_normal().sum()
+            if self.cfg.encoder.information_bottleneck
+            else torch.zeros(())
+        )
+        return PEARLCriticLosses(q_loss, kl, q_pred.mean().detach()), z
+
+    def actor_losses(self, obs: Tensor, z_bar: Tensor) -> PEARLActorLosses:
+        """V and policy losses on z̄ = z detached: the encoder gets nothing from them (oyster agent.py)."""
+        sac = self.cfg.sac
+        obs_z = torch.cat([obs, z_bar], -1)
+        pi = self.policy(obs_z, generator=self.generator)
+        q_new = self.qf(torch.cat([obs, pi.action, z_bar], -1)).min(dim=0).values  # [T*B, 1]
+        v_loss = (self.vf(obs_z) - (q_new - pi.log_prob).detach()).pow(2).mean()
+        pol = policy_loss(pi, q_new, 1.0, sac.policy_mean_reg, sac.policy_std_reg)
+        return PEARLActorLosses(v_loss, pol, pi.log_prob.mean().detach())
+
+    def update(self, batch: TrainBatch) -> dict[str, float]:
+        # oyster's order: the encoder and Q step on (KL + Q loss); then V, its target and the
+        # policy step, with the new-action Q values taken from the just-updated Q networks.
+        critic, z = self.critic_losses(batch)
+        self._step(("encoder", "qf"), critic.q + critic.kl)
+        actor = self.actor_losses(batch.rl.flat().obs, z.detach())
+        self._step(("vf",), actor.v)
+        soft_update(self.target_vf, self.vf, self.cfg.sac.tau)
+        self._step(("policy",), actor.policy)
+        return {
+            "loss/q": critic.q.item(),
+            "loss/kl": critic.kl.item(),
+            "loss/v": actor.v.item(),
+            "loss/policy": actor.policy.item(),
+            "q_mean": critic.q_mean.item(),
+            "log_pi_mean": actor.log_pi_mean.item(),
+        }
+
+    def _step(self, names: tuple[str, ...], loss: Tensor) -> None:
+        params = [p for n in names for p in getattr(self, n).parameters()]
+        for n in names:
+            self.optimizers[n].zero_grad()
+        loss.backward(inputs=params)  # only the stepped networks receive gradients
+        for n in names:
+            self.optimizers[n].step()
+
+    def state_dict(self) -> dict[str, Any]:
+        nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "qf", "vf", "target_vf")}
+        opts = {n: o.state_dict() for n, o in self.optimizers.items()}
+        return {"nets": nets, "optimizers": opts, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for n, s in state["nets"].items():
+            getattr(self, n).load_state_dict(s)
+        for n, s in state["optimizers"].items():
+            self.optimizers[n].load_state_dict(s)
+        self.generator.set_state(state["generator"])
+
+
+METHOD = MethodSpec(
+    name="pearl",
+    config_cls=PEARLConfig,
+    build=PEARLAgent,
+    budget_overrides=SAC_FAMILY_BUDGETS,
+    for_task_family=next_obs_for_dynamics,
+)

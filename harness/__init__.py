@@ -1,0 +1,1 @@
+"""Suites, collection, training loops, the meta-test protocol, tracking and the CLI."""

@@ -1,0 +1,90 @@
+"""One run, as data: `RunConfig`, resolved from (method, env, seed, budget, variant, overrides)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from dataclasses import dataclass
+from typing import Any
+
+from harness.budgets import (
+    check_budget,
+    protocol_for,
+    sac_family_paper_overrides,
+    sac_family_small_overrides,
+    schedule_for,
+)
+from harness.protocol import ProtocolConfig
+from harness.registry import get_method
+from harness.schedule import OffPolicySchedule
+from harness.suites import SuiteOptions, suite_kind, task_changes
+from metacard.core.config import check, flatten, to_json, with_overrides
+
+DEFAULT_HORIZON = {"metaworld-ml1": 150, "mujoco": 200, "toy": 20}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    method: str
+    env: str
+    seed: int
+    budget: str
+    variant: str
+    algo: Any
+    """The method's own config dataclass (e.g. `PEARLConfig`)."""
+    schedule: OffPolicySchedule
+    protocol: ProtocolConfig
+    suite: SuiteOptions
+    threads: int = 1
+    """torch intra-op threads for this run (one per run; run seeds in parallel processes)."""
+
+    def __post_init__(self) -> None:
+        check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
+        check(1 <= self.threads <= 256, f"threads must be in [1, 256], got {self.threads}")
+
+    @property
+    def horizon(self) -> int:
+        return self.suite.horizon or DEFAULT_HORIZON[suite_kind(self.env)]
+
+    @property
+    def config_hash(self) -> str:
+        return hashlib.sha256(to_json(self).encode()).hexdigest()[:16]
+
+    def params(self) -> dict[str, Any]:
+        """Flattened config for MLflow params."""
+        return {k: str(v) for k, v in flatten(self).items()}
+
+
+def resolve(
+    method: str,
+    env: str,
+    seed: int = 0,
+    budget: str = "smoke",
+    variant: str = "default",
+    overrides: dict[str, Any] | None = None,
+    threads: int = 1,
+) -> RunConfig:
+    """Build the full config of one run; every bad value raises ``ValueError`` with a one-line reason."""
+    spec = get_method(method)
+    kind = suite_kind(env)
+    check_budget(budget)
+    check(variant in spec.variants, f"unknown variant {variant!r} for {method}; valid: {', '.join(spec.variants)}")
+    algo = spec.for_task_family(spec.config_cls(), task_changes(env))
+    algo = with_overrides(algo, dict(spec.budget_overrides.get(budget, {})))
+    if spec.family == "off-policy":
+        extra = sac_family_paper_overrides(kind, env) if budget == "paper" else sac_family_small_overrides(kind)
+        algo = with_overrides(algo, extra)
+    algo = with_overrides(algo, dict(spec.variants[variant]))
+    horizon = DEFAULT_HORIZON[kind]
+    cfg = RunConfig(
+        method=method, env=env, seed=seed, budget=budget, variant=variant, algo=algo,
+        schedule=schedule_for(kind, env, budget, horizon), protocol=protocol_for(kind, budget),
+        suite=SuiteOptions(), threads=threads,
+    )
+    cfg = with_overrides(cfg, overrides or {})
+    if cfg.suite.horizon is not None and cfg.suite.horizon != horizon and not (overrides or {}).keys() & {
+        f"schedule.{f.name}" for f in dataclasses.fields(OffPolicySchedule)
+    }:
+        # a new horizon rescales the per-episode step counts of the budget, unless the user set them
+        cfg = dataclasses.replace(cfg, schedule=schedule_for(kind, env, budget, cfg.suite.horizon))
+    return cfg

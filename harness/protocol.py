@@ -1,0 +1,110 @@
+"""The meta-test protocol: one method-agnostic function, the same for train and test tasks.
+
+For every task (all tasks of the split run in parallel slots): start from the prior with an
+empty context, run ``num_exploration_episodes`` episodes while the context accumulates, then
+``num_scored_episodes`` episodes that are scored. After episode k (1-based) the belief is
+re-inferred from all context so far if k >= ``num_prior_episodes``; before that z is redrawn
+from the prior (oyster's ``num_exp_traj_eval``). Repeated ``num_trials`` times from scratch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from harness.collect import rollout
+from harness.suites.base import Task
+from harness.vec_env import VecMetaEnv
+from metacard.core.config import check
+from metacard.core.protocols import MetaAgent
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    num_exploration_episodes: int = 2
+    """Episodes collected before the scored ones (oyster MuJoCo: 2; MetaCURE's PEARL on ML1: 3)."""
+    num_prior_episodes: int = 2
+    """The belief is first inferred after this many episodes (oyster num_exp_traj_eval; 0 = after every episode)."""
+    num_scored_episodes: int = 1
+    """Episodes after exploration whose return/success is reported (averaged)."""
+    num_trials: int = 1
+    """Independent repetitions per task (oyster num_evals)."""
+    deterministic: bool = True
+    """Mean actions at meta-test (oyster eval_deterministic); z stays sampled."""
+    max_train_tasks: int | None = 10
+    """Evaluate on the first this-many train tasks (None: all)."""
+    max_test_tasks: int | None = None
+    """Evaluate on the first this-many test tasks (None: all)."""
+
+    def __post_init__(self) -> None:
+        check(self.num_exploration_episodes >= 0, "protocol.num_exploration_episodes must be >= 0")
+        check(self.num_prior_episodes >= 0, "protocol.num_prior_episodes must be >= 0")
+        check(self.num_scored_episodes >= 1, "protocol.num_scored_episodes must be >= 1")
+        check(self.num_trials >= 1, "protocol.num_trials must be >= 1")
+
+    @property
+    def episodes_per_trial(self) -> int:
+        return self.num_exploration_episodes + self.num_scored_episodes
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    success_rate: float
+    """Mean over tasks and trials of any-step success in the scored episodes, in [0, 1]."""
+    ret: float
+    """Mean return of the scored episodes."""
+    returns_by_episode: np.ndarray
+    """[episodes_per_trial] mean return of episode k over tasks and trials: the adaptation curve."""
+    latents: np.ndarray
+    """[tasks * trials, Z] posterior means after exploration, for t-SNE."""
+    task_index: np.ndarray
+    """[tasks * trials] task index of each latent row."""
+
+
+def evaluate(
+    agent: MetaAgent,
+    vec: VecMetaEnv,
+    tasks: list[Task],
+    protocol: ProtocolConfig,
+    rng: np.random.Generator,
+    generator: torch.Generator,
+) -> EvalResult:
+    """Run the protocol on ``tasks`` (at most ``vec.num_envs`` at a time) with the eval streams given."""
+    returns, successes, latents, index = [], [], [], []
+    for _ in range(protocol.num_trials):
+        for start in range(0, len(tasks), vec.num_envs):
+            chunk = tasks[start : start + vec.num_envs]
+            vec.set_tasks(chunk)
+            agent.reset(len(chunk), generator)
+            latent = np.full((len(chunk), agent.latent_dim), np.nan, np.float32)
+
+            def between(slots: np.ndarray, done: np.ndarray) -> None:
+                infer = done >= protocol.num_prior_episodes
+                agent.end_episode(slots[infer], infer=True)
+                agent.end_episode(slots[~infer], infer=False)
+                adapted = slots[done == protocol.num_exploration_episodes]
+                if len(adapted):
+                    latent[adapted] = agent.belief_mean()[adapted]
+
+            out = rollout(
+                vec, agent, rng, num_slots=len(chunk), deterministic=protocol.deterministic,
+                num_episodes=protocol.episodes_per_trial, between_episodes=between,
+            )
+            returns.append([[ep.ret for ep in eps] for eps in out.episodes])
+            successes.append([[ep.success for ep in eps] for eps in out.episodes])
+            unset = np.isnan(latent).any(axis=1)  # no exploration episodes: the belief after the trial
+            latent[unset] = agent.belief_mean()[unset]
+            latents.append(latent)
+            index.extend(t.index for t in chunk)
+    ret = np.concatenate([np.asarray(r, float) for r in returns])  # [tasks * trials, episodes]
+    suc = np.concatenate([np.asarray(s, float) for s in successes])
+    scored = slice(protocol.num_exploration_episodes, None)
+    return EvalResult(
+        success_rate=float(suc[:, scored].mean()),
+        ret=float(ret[:, scored].mean()),
+        returns_by_episode=ret.mean(axis=0),
+        latents=np.concatenate(latents),
+        task_index=np.asarray(index),
+    )

@@ -1,0 +1,22 @@
+"""Methods by name. Each listed module exposes ``METHOD: MethodSpec``; a new method adds one line."""
+
+from __future__ import annotations
+
+import importlib
+
+from metacard.core.method import MethodSpec
+
+METHOD_MODULES: dict[str, str] = {
+    "pearl": "baselines.pearl",
+}
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(METHOD_MODULES)
+
+
+def get_method(name: str) -> MethodSpec:
+    if name not in METHOD_MODULES:
+        raise ValueError(f"unknown method {name!r}; valid: {', '.join(METHOD_MODULES)}")
+    spec: MethodSpec = importlib.import_module(METHOD_MODULES[name]).METHOD
+    return spec

@@ -1,0 +1,110 @@
+"""Task suites by harness name: ``make_suite("door-close", seed=0)``.
+
+Names are the lower-case, hyphenated names of the paper's tasks plus the toy
+``point-robot`` family. Building a suite imports its simulator lazily, so the toy
+suite works without MuJoCo or Meta-World installed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+from harness.suites.base import MetaEnv, StepResult, SuiteInfo, Task, TaskSuite
+
+ML1_ENVS = (
+    "door-unlock",
+    "faucet-close",
+    "door-close",
+    "button-press",
+    "plate-slide",
+    "door-lock",
+    "handle-press",
+    "plate-slide-back",
+)
+MUJOCO_ENVS = (
+    "half-cheetah-dir",
+    "ant-goal",
+    "half-cheetah-mass",
+    "walker-rand-params",
+    "half-cheetah-dir-mass",
+    "half-cheetah-dir-damp",
+)
+TOY_ENVS = ("point-robot", "point-robot-wind")
+ALL_ENVS = ML1_ENVS + MUJOCO_ENVS + TOY_ENVS
+
+_DYNAMICS = ("half-cheetah-mass", "walker-rand-params", "point-robot-wind")
+_BOTH = ("half-cheetah-dir-mass", "half-cheetah-dir-damp")
+
+
+def suite_kind(name: str) -> Literal["metaworld-ml1", "mujoco", "toy"]:
+    """Which suite an env belongs to, without building it."""
+    check_env(name)
+    return "metaworld-ml1" if name in ML1_ENVS else "mujoco" if name in MUJOCO_ENVS else "toy"
+
+
+def task_changes(name: str) -> Literal["reward", "dynamics", "both"]:
+    """What varies between the tasks of ``name``, without building it."""
+    check_env(name)
+    return "dynamics" if name in _DYNAMICS else "both" if name in _BOTH else "reward"
+
+
+def check_env(name: str) -> None:
+    if name not in ALL_ENVS:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ALL_ENVS)}")
+
+
+@dataclass(frozen=True)
+class SuiteOptions:
+    """Protocol-level knobs of a suite, recorded with every run."""
+
+    horizon: int | None = None
+    """Episode length; None takes the suite's default (150 for ML1, 200 for MuJoCo, 20 for the toy)."""
+    ml1_reward: Literal["dense", "sparse"] = "dense"
+    """ML1 only: Meta-World's v2 dense reward, or MetaCURE's success-gated reward (reward only on success steps)."""
+    ml1_num_test_tasks: int = 10
+    """ML1 only: how many of the 50 held-out test goals to use (MetaCURE uses the first 10)."""
+
+    def __post_init__(self) -> None:
+        if self.horizon is not None and not 1 <= self.horizon <= 500:
+            raise ValueError(f"horizon must be in [1, 500], got {self.horizon}")
+        if not 1 <= self.ml1_num_test_tasks <= 50:
+            raise ValueError(f"ml1_num_test_tasks must be in [1, 50], got {self.ml1_num_test_tasks}")
+
+
+def _builder(name: str) -> Callable[[str, int, SuiteOptions], TaskSuite]:
+    if name in ML1_ENVS:
+        from harness.suites.metaworld_ml1 import ML1Suite
+
+        return ML1Suite
+    if name in MUJOCO_ENVS:
+        from harness.suites.mujoco import MujocoSuite
+
+        return MujocoSuite
+    from harness.suites.toy import PointRobotSuite
+
+    return PointRobotSuite
+
+
+def make_suite(name: str, seed: int, options: SuiteOptions | None = None) -> TaskSuite:
+    """Build the suite ``name`` with its task lists drawn deterministically from ``seed``."""
+    check_env(name)
+    return _builder(name)(name, seed, options or SuiteOptions())
+
+
+__all__ = [
+    "ALL_ENVS",
+    "ML1_ENVS",
+    "MUJOCO_ENVS",
+    "TOY_ENVS",
+    "MetaEnv",
+    "StepResult",
+    "SuiteInfo",
+    "SuiteOptions",
+    "Task",
+    "TaskSuite",
+    "check_env",
+    "make_suite",
+    "suite_kind",
+    "task_changes",
+]

@@ -1,0 +1,117 @@
+"""Meta-World v3 ML1 suites, MetaCURE protocol: 50 train goals, the first N of the 50 test goals.
+
+The ``metaworld.ML1`` benchmark object (≈ 1.2 s to build) is kept on the suite, so
+``make_env`` only instantiates the env class (≈ 150 ms). Envs are built directly from
+the benchmark's class, not through ``gym.make_vec`` (metaworld 3.1.1 returns the test
+tasks from its ``ML1-train`` registration).
+"""
+
+from __future__ import annotations
+
+import pickle
+from typing import Any
+
+import metaworld
+import numpy as np
+
+from harness.suites import SuiteOptions
+from harness.suites.base import Split, StepResult, SuiteInfo, Task
+
+DEFAULT_HORIZON = 150
+"""MetaCURE's ``max_path_length`` for Meta-World."""
+OBS_DIM = 39
+ACT_DIM = 4
+
+
+def _v3_name(name: str) -> str:
+    return f"{name}-v3"
+
+
+def _rand_vec(mw_task: Any) -> np.ndarray:
+    """The task's frozen object/goal position vector (3 or 6 floats, metres)."""
+    return np.asarray(pickle.loads(mw_task.data)["rand_vec"], dtype=np.float64)
+
+
+def _wrap_tasks(env: str, split: Split, mw_tasks: list[Any]) -> list[Task]:
+    tasks = []
+    for i, mw_task in enumerate(mw_tasks):
+        params = tuple((f"rand_vec_{k}", float(v)) for k, v in enumerate(_rand_vec(mw_task)))
+        tasks.append(Task(env=env, split=split, index=i, params=params, payload=mw_task))
+    return tasks
+
+
+def _build_ml1(v3_name: str, seed: int) -> Any:
+    # metaworld reseeds the global numpy RNG while sampling goals; it restores it
+    # itself, but keep the guarantee here independent of that implementation detail.
+    state = np.random.get_state()  # noqa: NPY002 (saving, not drawing)
+    try:
+        return metaworld.ML1(v3_name, seed=seed)
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+
+
+class ML1Env:
+    """One Meta-World env; obs [39] float32 (goal slice ``obs[-3:]`` zero), action [4] in [-1, 1].
+
+    ``reward_mode="sparse"`` keeps the env reward only on steps with ``info["success"]``
+    (MetaCURE's ``metaworld_sparse``); ``"dense"`` is Meta-World's v2 reward in (0, 10).
+    """
+
+    obs_dim = OBS_DIM
+    act_dim = ACT_DIM
+
+    def __init__(self, env: Any, reward_mode: str) -> None:
+        self._env = env
+        self._sparse = reward_mode == "sparse"
+        self._task_set = False
+
+    def set_task(self, task: Task) -> None:
+        self._env.set_task(task.payload)
+        self._task_set = True
+
+    def reset(self, seed: int) -> np.ndarray:
+        if not self._task_set:
+            raise RuntimeError("set_task must be called before reset")
+        # Meta-World ignores reset(seed=...); env.seed is the only way in.
+        self._env.seed(int(seed))
+        obs, _ = self._env.reset()
+        return obs.astype(np.float32)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        success = float(info["success"])
+        if self._sparse and success == 0.0:
+            reward = 0.0
+        return StepResult(
+            obs=obs.astype(np.float32),
+            reward=float(reward),
+            terminated=bool(terminated),
+            truncated=bool(truncated),
+            success=success,
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+class ML1Suite:
+    """An ML1 environment (``door-close`` → ``door-close-v3``) with MetaCURE's train/test split."""
+
+    def __init__(self, name: str, seed: int, options: SuiteOptions) -> None:
+        self._v3_name = _v3_name(name)
+        self._options = options
+        self._ml1 = _build_ml1(self._v3_name, seed)
+        self.info = SuiteInfo(
+            env=name,
+            suite="metaworld-ml1",
+            horizon=options.horizon or DEFAULT_HORIZON,
+            metric="success_rate",
+            changes="reward",
+        )
+        self.train_tasks = _wrap_tasks(name, "train", list(self._ml1.train_tasks))
+        self.test_tasks = _wrap_tasks(name, "test", list(self._ml1.test_tasks[: options.ml1_num_test_tasks]))
+
+    def make_env(self) -> ML1Env:
+        # train_classes and test_classes are the same dict in ML1, so one class serves both splits.
+        env_cls = self._ml1.train_classes[self._v3_name]
+        return ML1Env(env_cls(), self._options.ml1_reward)

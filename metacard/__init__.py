@@ -1,0 +1,1 @@
+"""MetaCARD (Wang et al., AAAI 2024) and the shared meta-RL method core."""

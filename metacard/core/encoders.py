@@ -1,0 +1,60 @@
+"""Permutation-invariant set encoders q(z | c) (PEARL §1.2; MetaCARD Eq. 2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from metacard.core.nets import MLP
+from metacard.core.types import Belief, TransitionBatch
+
+MIN_VAR = 1e-7  # PEARL clamps per-transition variances at 1e-7 before the product
+
+
+def context_features(context: TransitionBatch, use_next_obs: bool) -> Tensor:
+    """Per-transition encoder input [T, N, C]: (s, a, r) or (s, a, r, s')."""
+    parts = [context.obs, context.act, context.rew]
+    if use_next_obs:
+        parts.append(context.next_obs)
+    return torch.cat(parts, dim=-1)
+
+
+def context_dim(obs_dim: int, act_dim: int, use_next_obs: bool) -> int:
+    return obs_dim + act_dim + 1 + (obs_dim if use_next_obs else 0)
+
+
+def product_of_gaussians(mu: Tensor, var: Tensor) -> Belief:
+    """Combine N per-transition Gaussian factors [T, N, Z] into one diagonal Gaussian [T, Z]."""
+    var = var.clamp_min(MIN_VAR)
+    precision = var.reciprocal().sum(dim=1)
+    post_var = precision.reciprocal()
+    post_mean = post_var * (mu / var).sum(dim=1)
+    return Belief(post_mean, post_var)
+
+
+class ProductOfGaussiansEncoder(nn.Module):
+    """An MLP on every transition, combined by a product of Gaussians.
+
+    With ``information_bottleneck=False`` the encoder is deterministic: the belief mean is the
+    average of per-transition outputs and its variance is zero (CCM's default).
+    """
+
+    def __init__(self, in_dim: int, latent_dim: int, hidden: tuple[int, ...], information_bottleneck: bool) -> None:
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.information_bottleneck = information_bottleneck
+        out = 2 * latent_dim if information_bottleneck else latent_dim
+        self.net = MLP(in_dim, hidden, out)
+
+    def prior(self, num_tasks: int) -> Belief:
+        z = torch.zeros(num_tasks, self.latent_dim)
+        return Belief(z, torch.ones_like(z) if self.information_bottleneck else z.clone())
+
+    def infer(self, context: Tensor) -> Belief:
+        out = self.net(context)  # [T, N, 2Z] or [T, N, Z]
+        if not self.information_bottleneck:
+            mean = out.mean(dim=1)
+            return Belief(mean, torch.zeros_like(mean))
+        mu, pre_var = out.split(self.latent_dim, dim=-1)
+        return product_of_gaussians(mu, F.softplus(pre_var))

@@ -1,0 +1,36 @@
+"""SAC pieces shared by the SAC-family methods, as pure functions (Haarnoja et al. 2018)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from metacard.core.nets import PolicyOutput
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""
+    for t, s in zip(target.parameters(), source.parameters(), strict=True):
+        t.lerp_(s, tau)
+
+
+def bellman_target(rew: Tensor, terminated: Tensor, next_value: Tensor, reward_scale: float, discount: float) -> Tensor:
+    """y = reward_scale · r + (1 − done) · γ · V'(s'); truncation is not a terminal state. [B, 1]"""
+    return reward_scale * rew + (1.0 - terminated) * discount * next_value
+
+
+def policy_loss(pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mean_reg: float, std_reg: float) -> Tensor:
+    """E[α log π(ã|s) − Q(s, ã)] plus rlkit's mean and log-std regularisers (PEARL §2)."""
+    reg = mean_reg * pi.mean.pow(2).mean() + std_reg * pi.log_std.pow(2).mean()
+    return (temperature * pi.log_prob - q_new).mean() + reg
+
+
+def temperature_loss(log_alpha: Tensor, log_prob: Tensor, target_entropy: float) -> Tensor:
+    """Automatic entropy tuning (SAC v2): −E[log α · (log π + H̄)], gradient only to log α."""
+    return -(log_alpha * (log_prob.detach() + target_entropy)).mean()
+
+
+def repeat_per_task(z: Tensor, batch_size: int) -> Tensor:
+    """One z per task [T, Z] -> one per RL transition [T*B, Z] (task-major, matching ``flat()``)."""
+    return z.repeat_interleave(batch_size, dim=0)

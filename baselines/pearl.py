@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
@@ -63,7 +63,8 @@ class PEARLAgent(SetEncoderAgent):
         self.target_vf = copy.deepcopy(self.vf).requires_grad_(False)
         lr = cfg.net.lr
         self.optimizers = {
-            name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr) for name in ("encoder", "policy", "qf", "vf")
+            name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr)
+            for name in ("encoder", "policy", "qf", "vf")
         }
 
     def critic_losses(self, batch: TrainBatch) -> tuple[PEARLCriticLosses, Tensor]:

@@ -40,22 +40,46 @@ def protocol_for(kind: SuiteKind, budget: str) -> ProtocolConfig:
     return base
 
 
-def schedule_for(kind: SuiteKind, env: str, budget: str, horizon: int) -> OffPolicySchedule:
+def schedule_for(kind: SuiteKind, env: str, budget: str, horizon: int, family: str = "off-policy") -> Any:
+    """The training schedule of a method family at a budget."""
+    if family == "on-policy":
+        from harness.onpolicy import onpolicy_schedule_for
+
+        return onpolicy_schedule_for(kind, env, budget, horizon)
+    return offpolicy_schedule_for(kind, env, budget, horizon)
+
+
+def offpolicy_schedule_for(kind: SuiteKind, env: str, budget: str, horizon: int) -> OffPolicySchedule:
     if budget == "smoke":
         return OffPolicySchedule(
-            num_iterations=2, num_initial_steps=horizon, num_tasks_sample=2, num_steps_prior=horizon,
-            num_extra_rl_steps_posterior=horizon, num_train_steps_per_itr=10, replay_capacity=10_000,
+            num_iterations=2,
+            num_initial_steps=horizon,
+            num_tasks_sample=2,
+            num_steps_prior=horizon,
+            num_extra_rl_steps_posterior=horizon,
+            num_train_steps_per_itr=10,
+            replay_capacity=10_000,
         )
     if budget == "small":
         if kind == "toy":
             return OffPolicySchedule(
-                num_iterations=60, num_initial_steps=200, num_tasks_sample=5, num_steps_prior=100,
-                num_extra_rl_steps_posterior=100, num_train_steps_per_itr=200, eval_every=5,
+                num_iterations=60,
+                num_initial_steps=200,
+                num_tasks_sample=5,
+                num_steps_prior=100,
+                num_extra_rl_steps_posterior=100,
+                num_train_steps_per_itr=200,
+                eval_every=5,
                 replay_capacity=100_000,
             )
         return OffPolicySchedule(
-            num_iterations=60, num_initial_steps=4 * horizon // 2, num_tasks_sample=5, num_steps_prior=2 * horizon,
-            num_extra_rl_steps_posterior=2 * horizon, num_train_steps_per_itr=500, eval_every=5,
+            num_iterations=60,
+            num_initial_steps=4 * horizon // 2,
+            num_tasks_sample=5,
+            num_steps_prior=2 * horizon,
+            num_extra_rl_steps_posterior=2 * horizon,
+            num_train_steps_per_itr=500,
+            eval_every=5,
             replay_capacity=200_000,
         )
     return _paper_schedule(kind, env)
@@ -66,13 +90,21 @@ def _paper_schedule(kind: SuiteKind, env: str) -> OffPolicySchedule:
         # MetaCURE's PEARL baseline on ML1 (algorithms.md §9.4): 600/600/600 steps per sampled
         # task, 4000 gradient steps; 500 iterations (≈ 9 M env steps) is our choice.
         return OffPolicySchedule(
-            num_iterations=500, num_initial_steps=600, num_tasks_sample=5, num_steps_prior=600,
-            num_steps_posterior=600, num_extra_rl_steps_posterior=600, num_train_steps_per_itr=4000,
+            num_iterations=500,
+            num_initial_steps=600,
+            num_tasks_sample=5,
+            num_steps_prior=600,
+            num_steps_posterior=600,
+            num_extra_rl_steps_posterior=600,
+            num_train_steps_per_itr=4000,
         )
     if kind == "toy":
         # oyster point-robot.json
         return OffPolicySchedule(
-            num_iterations=500, num_initial_steps=200, num_steps_prior=200, num_extra_rl_steps_posterior=200,
+            num_iterations=500,
+            num_initial_steps=200,
+            num_steps_prior=200,
+            num_extra_rl_steps_posterior=200,
             num_train_steps_per_itr=1000,
         )
     if env == "half-cheetah-dir":

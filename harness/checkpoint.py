@@ -29,7 +29,9 @@ def load(path: Path) -> dict[str, Any]:
     try:
         state = torch.load(path, weights_only=False)
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as e:
-        raise CheckpointError(f"corrupt checkpoint {path}: {type(e).__name__}; delete it or rerun with --fresh") from None
+        raise CheckpointError(
+            f"corrupt checkpoint {path}: {type(e).__name__}; delete it or rerun with --fresh"
+        ) from None
     if not isinstance(state, dict) or "format" not in state:
         raise CheckpointError(f"corrupt checkpoint {path}: not a harness checkpoint; delete it or rerun with --fresh")
     return state

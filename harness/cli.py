@@ -33,13 +33,22 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--budget", default="smoke", help=f"one of {', '.join(BUDGETS)} (default smoke)")
     r.add_argument("--variant", default="default", help="a method variant, e.g. no-lcard for metacard")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. algo.encoder.kl_weight=0.5 or schedule.num_iterations=10")
-    r.add_argument("--tracking-uri", default=None, help="MLflow store (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. algo.encoder.kl_weight=0.5 or schedule.num_iterations=10",
+    )
+    r.add_argument(
+        "--tracking-uri", default=None, help="MLflow store (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)"
+    )
     r.add_argument("--experiment", default="metacard-bench")
     r.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"))
     r.add_argument("--threads", type=int, default=1, help="torch threads for this run (default 1)")
-    r.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint or finished run; start a new run")
+    r.add_argument(
+        "--fresh", action="store_true", help="ignore an existing checkpoint or finished run; start a new run"
+    )
     r.add_argument("--no-progress", action="store_true")
     sub.add_parser("list", help="list methods, envs and budgets")
     return p
@@ -76,8 +85,13 @@ def _dispatch(args: argparse.Namespace) -> int:
     from harness.tracking import default_tracking_uri
 
     cfg = resolve(args.method, args.env, args.seed, args.budget, args.variant, _parse_set(args.set), args.threads)
-    opts = RunOptions(args.tracking_uri or default_tracking_uri(), args.experiment, args.checkpoint_dir,
-                      args.fresh, not args.no_progress)
+    opts = RunOptions(
+        args.tracking_uri or default_tracking_uri(),
+        args.experiment,
+        args.checkpoint_dir,
+        args.fresh,
+        not args.no_progress,
+    )
     out = run(cfg, opts)
     if out.status == "reused":
         print(f"already finished: MLflow run {out.run_id} (same config hash {cfg.config_hash}); --fresh reruns it")

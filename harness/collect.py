@@ -7,8 +7,8 @@ conditions on the encoder buffer, the meta-test protocol on the online context.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

@@ -16,7 +16,6 @@ from harness.budgets import (
 )
 from harness.protocol import ProtocolConfig
 from harness.registry import get_method
-from harness.schedule import OffPolicySchedule
 from harness.suites import SuiteOptions, suite_kind, task_changes
 from metacard.core.config import check, flatten, to_json, with_overrides
 
@@ -32,7 +31,8 @@ class RunConfig:
     variant: str
     algo: Any
     """The method's own config dataclass (e.g. `PEARLConfig`)."""
-    schedule: OffPolicySchedule
+    schedule: Any
+    """The loop's schedule: `OffPolicySchedule` for the SAC family, the on-policy loop's own otherwise."""
     protocol: ProtocolConfig
     suite: SuiteOptions
     threads: int = 1
@@ -77,14 +77,23 @@ def resolve(
     algo = with_overrides(algo, dict(spec.variants[variant]))
     horizon = DEFAULT_HORIZON[kind]
     cfg = RunConfig(
-        method=method, env=env, seed=seed, budget=budget, variant=variant, algo=algo,
-        schedule=schedule_for(kind, env, budget, horizon), protocol=protocol_for(kind, budget),
-        suite=SuiteOptions(), threads=threads,
+        method=method,
+        env=env,
+        seed=seed,
+        budget=budget,
+        variant=variant,
+        algo=algo,
+        schedule=schedule_for(kind, env, budget, horizon, spec.family),
+        protocol=protocol_for(kind, budget),
+        suite=SuiteOptions(),
+        threads=threads,
     )
     cfg = with_overrides(cfg, overrides or {})
-    if cfg.suite.horizon is not None and cfg.suite.horizon != horizon and not (overrides or {}).keys() & {
-        f"schedule.{f.name}" for f in dataclasses.fields(OffPolicySchedule)
-    }:
+    if (
+        cfg.suite.horizon is not None
+        and cfg.suite.horizon != horizon
+        and not (overrides or {}).keys() & {f"schedule.{f.name}" for f in dataclasses.fields(cfg.schedule)}
+    ):
         # a new horizon rescales the per-episode step counts of the budget, unless the user set them
-        cfg = dataclasses.replace(cfg, schedule=schedule_for(kind, env, budget, cfg.suite.horizon))
+        cfg = dataclasses.replace(cfg, schedule=schedule_for(kind, env, budget, cfg.suite.horizon, spec.family))
     return cfg

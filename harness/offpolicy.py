@@ -9,7 +9,6 @@ holds no method logic.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,6 +17,7 @@ from harness.collect import rollout
 from harness.config import RunConfig
 from harness.protocol import EvalResult, evaluate
 from harness.suites.base import TaskSuite
+from harness.trainer import IterationLog
 from harness.vec_env import VecMetaEnv
 from metacard.core.buffers import MultiTaskReplay
 from metacard.core.protocols import MetaAgent
@@ -28,16 +28,11 @@ NUMPY_STREAMS = ("collect", "replay", "tasks", "eval")
 TORCH_STREAMS = ("collect_act", "eval_act")
 
 
-@dataclass
-class IterationLog:
-    iteration: int
-    env_steps: int
-    metrics: dict[str, float]
-    evals: dict[str, EvalResult]
-
-
 class OffPolicyTrainer:
-    """Owns the buffers, the random streams and the counters of one run; checkpointable."""
+    """Owns the buffers, the random streams and the counters of one run; checkpointable.
+
+    Implements `harness.trainer.Trainer`.
+    """
 
     def __init__(self, cfg: RunConfig, suite: TaskSuite, agent: MetaAgent) -> None:
         self.cfg, self.suite, self.agent = cfg, suite, agent
@@ -78,8 +73,15 @@ class OffPolicyTrainer:
                 self.agent.end_episode(slots, infer=False)
 
         # the first episode of a posterior phase still runs with a prior z (oyster)
-        out = rollout(self.vec, self.agent, rng, num_slots=len(task_ids), deterministic=False,
-                      min_steps=num_steps, between_episodes=between)
+        out = rollout(
+            self.vec,
+            self.agent,
+            rng,
+            num_slots=len(task_ids),
+            deterministic=False,
+            min_steps=num_steps,
+            between_episodes=between,
+        )
         for t, data in zip(task_ids, out.transitions):
             self.rl_buffer.add(int(t), data)
             if to_encoder:
@@ -122,8 +124,14 @@ class OffPolicyTrainer:
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self) -> dict[str, EvalResult]:
         return {
-            split: evaluate(self.agent, self.vec, self._eval_tasks(split), self.cfg.protocol,
-                            self.rngs["eval"], self.generators["eval_act"])
+            split: evaluate(
+                self.agent,
+                self.vec,
+                self._eval_tasks(split),
+                self.cfg.protocol,
+                self.rngs["eval"],
+                self.generators["eval_act"],
+            )
             for split in ("train", "test")
         }
 
@@ -143,12 +151,14 @@ class OffPolicyTrainer:
             metrics[f"eval/{split}/return"] = res.ret
             for k, r in enumerate(res.returns_by_episode):
                 metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)
-        metrics.update({
-            "time/env_steps_per_s": (self.env_steps - steps0) / max(t1 - t0, 1e-9),
-            "time/grad_steps_per_s": sch.num_train_steps_per_itr / max(t2 - t1, 1e-9),
-            "time/eval_s": t3 - t2,
-            "progress/iteration": float(self.iteration),
-        })
+        metrics.update(
+            {
+                "time/env_steps_per_s": (self.env_steps - steps0) / max(t1 - t0, 1e-9),
+                "time/grad_steps_per_s": sch.num_train_steps_per_itr / max(t2 - t1, 1e-9),
+                "time/eval_s": t3 - t2,
+                "progress/iteration": float(self.iteration),
+            }
+        )
         return IterationLog(self.iteration, self.env_steps, metrics, evals)
 
     # ---- checkpointing ----------------------------------------------------------------------
@@ -173,12 +183,10 @@ class OffPolicyTrainer:
         for n, s in state["generators"].items():
             self.generators[n].set_state(s)
 
+    def total_env_steps(self) -> int:
+        """Training env steps of the whole run (episodes are finished, so a lower bound)."""
+        sch = self.cfg.schedule
+        return len(self.suite.train_tasks) * sch.num_initial_steps + sch.num_iterations * sch.steps_per_iteration
+
     def close(self) -> None:
         self.vec.close()
-
-
-def total_env_steps(cfg: RunConfig, num_train_tasks: int) -> int:
-    """Training env steps of the whole run (episodes are finished, so a lower bound)."""
-    sch = cfg.schedule
-    return num_train_tasks * sch.num_initial_steps + sch.num_iterations * sch.steps_per_iteration
-

@@ -80,7 +80,7 @@ def evaluate(
             agent.reset(len(chunk), generator)
             latent = np.full((len(chunk), agent.latent_dim), np.nan, np.float32)
 
-            def between(slots: np.ndarray, done: np.ndarray) -> None:
+            def between(slots: np.ndarray, done: np.ndarray, latent: np.ndarray = latent) -> None:
                 infer = done >= protocol.num_prior_episodes
                 agent.end_episode(slots[infer], infer=True)
                 agent.end_episode(slots[~infer], infer=False)
@@ -89,8 +89,13 @@ def evaluate(
                     latent[adapted] = agent.belief_mean()[adapted]
 
             out = rollout(
-                vec, agent, rng, num_slots=len(chunk), deterministic=protocol.deterministic,
-                num_episodes=protocol.episodes_per_trial, between_episodes=between,
+                vec,
+                agent,
+                rng,
+                num_slots=len(chunk),
+                deterministic=protocol.deterministic,
+                num_episodes=protocol.episodes_per_trial,
+                between_episodes=between,
             )
             returns.append([[ep.ret for ep in eps] for eps in out.episodes])
             successes.append([[ep.success for ep in eps] for eps in out.episodes])

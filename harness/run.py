@@ -20,10 +20,10 @@ from tqdm import tqdm
 
 from harness import checkpoint
 from harness.config import RunConfig
-from harness.offpolicy import OffPolicyTrainer, total_env_steps
 from harness.registry import get_method
 from harness.suites import make_suite, suite_kind
 from harness.tracking import Tracker, git_sha
+from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import to_json
 from metacard.core.seeding import seed_torch_init, torch_stream
 
@@ -50,8 +50,14 @@ class RunOutcome:
 
 def _tags(cfg: RunConfig) -> dict[str, str]:
     return {
-        "method": cfg.method, "variant": cfg.variant, "env": cfg.env, "suite": suite_kind(cfg.env),
-        "seed": str(cfg.seed), "budget": cfg.budget, "config_hash": cfg.config_hash, "git_sha": git_sha(),
+        "method": cfg.method,
+        "variant": cfg.variant,
+        "env": cfg.env,
+        "suite": suite_kind(cfg.env),
+        "seed": str(cfg.seed),
+        "budget": cfg.budget,
+        "config_hash": cfg.config_hash,
+        "git_sha": git_sha(),
         "torch_threads": str(cfg.threads),
     }
 
@@ -79,7 +85,7 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     seed_torch_init(cfg.seed)
     agent = spec.build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(cfg.seed, "train"))
     probe.close()
-    trainer = OffPolicyTrainer(cfg, suite, agent)
+    trainer = make_trainer(cfg, suite, agent)
     if state is not None:
         trainer.load_state_dict(state["trainer"])
         tracker.resume(state["run_id"])
@@ -87,7 +93,7 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
         tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", _tags(cfg), cfg.params())
         tracker.log_dict(json.loads(to_json(cfg)), "config.json")
     try:
-        metrics = _train(cfg, opts, trainer, tracker, ckpt_path, len(suite.train_tasks))
+        metrics = _train(cfg, opts, trainer, tracker, ckpt_path)
     except KeyboardInterrupt:
         tracker.finish("KILLED")
         raise
@@ -101,11 +107,17 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     return RunOutcome(tracker.run_id, "finished", metrics)
 
 
-def _train(cfg: RunConfig, opts: RunOptions, trainer: OffPolicyTrainer, tracker: Tracker, ckpt_path: Path,
-           num_train_tasks: int) -> dict[str, float]:
+def _train(cfg: RunConfig, opts: RunOptions, trainer: Trainer, tracker: Tracker, ckpt_path: Path) -> dict[str, float]:
     sch = cfg.schedule
-    bar = tqdm(total=total_env_steps(cfg, num_train_tasks), initial=trainer.env_steps, unit="step",
-               disable=not opts.progress, file=sys.stderr, dynamic_ncols=True, desc=f"{cfg.method} {cfg.env}")
+    bar = tqdm(
+        total=trainer.total_env_steps(),
+        initial=trainer.env_steps,
+        unit="step",
+        disable=not opts.progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        desc=f"{cfg.method} {cfg.env}",
+    )
     last: dict[str, float] = {}
     while trainer.iteration < sch.num_iterations:
         log = trainer.run_iteration(time.perf_counter)
@@ -114,17 +126,27 @@ def _train(cfg: RunConfig, opts: RunOptions, trainer: OffPolicyTrainer, tracker:
         if log.evals:
             _log_latents(tracker, log)
         if log.iteration % sch.checkpoint_every == 0 or log.iteration == sch.num_iterations:
-            checkpoint.save(ckpt_path, {"format": CHECKPOINT_FORMAT, "run_id": tracker.run_id,
-                                        "config": asdict(cfg), "trainer": trainer.state_dict()})
+            checkpoint.save(
+                ckpt_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "run_id": tracker.run_id,
+                    "config": asdict(cfg),
+                    "trainer": trainer.state_dict(),
+                },
+            )
         bar.update(log.env_steps - bar.n)
         ev = {k.split("/")[1]: v for k, v in last.items() if k.endswith(("/success_rate",)) and k.startswith("eval/")}
-        bar.set_postfix(it=f"{log.iteration}/{sch.num_iterations}", **{f"{k}_succ": f"{v:.2f}" for k, v in ev.items()},
-                        test_ret=f"{last.get('eval/test/return', float('nan')):.1f}")
+        bar.set_postfix(
+            it=f"{log.iteration}/{sch.num_iterations}",
+            **{f"{k}_succ": f"{v:.2f}" for k, v in ev.items()},
+            test_ret=f"{last.get('eval/test/return', float('nan')):.1f}",
+        )
     bar.close()
     return last
 
 
-def _log_latents(tracker: Tracker, log) -> None:  # noqa: ANN001 - IterationLog
+def _log_latents(tracker: Tracker, log: IterationLog) -> None:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "latents.npz"
         res = log.evals

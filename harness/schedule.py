@@ -32,12 +32,21 @@ class OffPolicySchedule:
     def __post_init__(self) -> None:
         for name in ("num_iterations", "num_tasks_sample", "eval_every", "checkpoint_every", "replay_capacity"):
             check(getattr(self, name) >= 1, f"schedule.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("num_initial_steps", "num_steps_prior", "num_steps_posterior",
-                     "num_extra_rl_steps_posterior", "num_train_steps_per_itr"):
+        for name in (
+            "num_initial_steps",
+            "num_steps_prior",
+            "num_steps_posterior",
+            "num_extra_rl_steps_posterior",
+            "num_train_steps_per_itr",
+        ):
             check(getattr(self, name) >= 0, f"schedule.{name} must be >= 0, got {getattr(self, name)}")
-        check(self.num_initial_steps + self.num_steps_prior + self.num_steps_posterior > 0,
-              "schedule: the encoder buffer would stay empty (initial, prior and posterior steps are all 0)")
+        check(
+            self.num_initial_steps + self.num_steps_prior + self.num_steps_posterior > 0,
+            "schedule: the encoder buffer would stay empty (initial, prior and posterior steps are all 0)",
+        )
 
     @property
     def steps_per_iteration(self) -> int:
-        return self.num_tasks_sample * (self.num_steps_prior + self.num_steps_posterior + self.num_extra_rl_steps_posterior)
+        return self.num_tasks_sample * (
+            self.num_steps_prior + self.num_steps_posterior + self.num_extra_rl_steps_posterior
+        )

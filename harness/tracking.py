@@ -50,8 +50,9 @@ def check_reachable(uri: str, timeout_s: float = 5.0) -> None:
 
 def git_sha() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).resolve().parent
+        )
         sha = out.stdout.strip()
         return sha or "unknown"
     except (OSError, subprocess.SubprocessError):
@@ -73,7 +74,9 @@ class Tracker:
     def find_finished(self, config_hash: str) -> str | None:
         """The id of a FINISHED run with this config hash, if any."""
         runs = self.client.search_runs(
-            [self.experiment_id], f"tags.config_hash = '{config_hash}' and attributes.status = 'FINISHED'", max_results=1
+            [self.experiment_id],
+            f"tags.config_hash = '{config_hash}' and attributes.status = 'FINISHED'",
+            max_results=1,
         )
         return runs[0].info.run_id if runs else None
 

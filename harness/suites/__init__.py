@@ -7,8 +7,9 @@ suite works without MuJoCo or Meta-World installed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 from harness.suites.base import MetaEnv, StepResult, SuiteInfo, Task, TaskSuite
 

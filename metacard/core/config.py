@@ -30,7 +30,10 @@ class NetConfig:
     """Adam learning rate of every network (PEARL: 3e-4)."""
 
     def __post_init__(self) -> None:
-        check(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"net.hidden must be positive widths, got {self.hidden}")
+        check(
+            len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+            f"net.hidden must be positive widths, got {self.hidden}",
+        )
         check(0 < self.lr < 1, f"net.lr must be in (0, 1), got {self.lr}")
 
 

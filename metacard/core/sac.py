@@ -20,7 +20,9 @@ def bellman_target(rew: Tensor, terminated: Tensor, next_value: Tensor, reward_s
     return reward_scale * rew + (1.0 - terminated) * discount * next_value
 
 
-def policy_loss(pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mean_reg: float, std_reg: float) -> Tensor:
+def policy_loss(
+    pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mean_reg: float, std_reg: float
+) -> Tensor:
     """E[α log π(ã|s) − Q(s, ã)] plus rlkit's mean and log-std regularisers (PEARL §2)."""
     reg = mean_reg * pi.mean.pow(2).mean() + std_reg * pi.log_std.pow(2).mean()
     return (temperature * pi.log_prob - q_new).mean() + reg

@@ -128,5 +128,6 @@ def sac_family_paper_overrides(kind: SuiteKind, env: str) -> dict[str, Any]:
 
 
 def sac_family_small_overrides(kind: SuiteKind) -> dict[str, Any]:
-    """Reward scale per suite at the non-paper budgets (the toy's −distance rewards are tiny)."""
-    return {"sac.reward_scale": 100.0} if kind == "toy" else {}
+    """Reward scale per suite at the non-paper budgets: oyster's 100 for the point robot makes
+    |Q| ~ 1e3–1e4, which takes far more gradient steps than a small budget has; 10 learns faster."""
+    return {"sac.reward_scale": 10.0} if kind == "toy" else {}

@@ -23,6 +23,7 @@ TOY_LEARNING = {
     "algo.net.hidden": "64,64",
     "algo.encoder.hidden": "64,64",
     "algo.data.batch_size": 64,
+    "algo.net.lr": 1e-3,
     "schedule.num_iterations": 40,
     "schedule.num_train_steps_per_itr": 250,
     "schedule.eval_every": 1000,

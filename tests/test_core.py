@@ -1,0 +1,104 @@
+"""The shared building blocks: buffers, posterior algebra, seeding streams, configs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metacard.core.buffers import MultiTaskReplay, TaskReplay
+from metacard.core.config import DataConfig, EncoderConfig, flatten, with_overrides
+from metacard.core.encoders import product_of_gaussians
+from metacard.core.seeding import numpy_stream, torch_stream
+from metacard.core.types import Belief
+
+
+def _transitions(task: int, episode: int, n: int) -> dict[str, np.ndarray]:
+    """Transitions whose every field encodes (task, episode, step), so a sample reveals its origin."""
+    step = np.arange(n, dtype=np.float32)
+    tag = np.full(n, 1000 * task + 100 * episode, np.float32) + step
+    return {
+        "obs": np.stack([tag, tag], 1),
+        "act": tag[:, None],
+        "rew": tag[:, None],
+        "next_obs": np.stack([tag + 0.5, tag + 0.5], 1),
+        "terminated": (step == n - 1).astype(np.float32)[:, None],
+    }
+
+
+def test_samples_come_only_from_the_requested_task_and_never_span_episodes() -> None:
+    buf = MultiTaskReplay(num_tasks=3, obs_dim=2, act_dim=1, capacity=1000)
+    for task in range(3):
+        for episode in range(4):
+            buf.add(task, _transitions(task, episode, 7))
+    rng = np.random.default_rng(0)
+    out = buf.sample(np.array([2, 0, 2, 1]), 50, rng)
+    assert out["obs"].shape == (4, 50, 2) and out["terminated"].shape == (4, 50, 1)
+    assert np.all(out["obs"][:, :, 0] // 1000 == np.array([2, 0, 2, 1])[:, None])
+    # a transition's next_obs belongs to the same stored row as its obs (no episode crossing)
+    np.testing.assert_array_equal(out["next_obs"], out["obs"] + 0.5)
+    assert np.all(out["rew"][..., 0] == out["obs"][..., 0])
+
+
+def test_ring_buffer_keeps_the_newest_transitions_and_clear_empties_one_task() -> None:
+    buf = TaskReplay(obs_dim=2, act_dim=1, capacity=10)
+    buf.add(_transitions(0, 0, 7))
+    buf.add(_transitions(0, 1, 7))
+    assert buf.size == 10
+    kept = set(buf.data["act"][:, 0].tolist())
+    assert kept == {4.0, 5.0, 6.0, *(100.0 + s for s in range(7))}  # 0..3 overwritten
+    multi = MultiTaskReplay(2, 2, 1, 10)
+    multi.add(0, _transitions(0, 0, 5))
+    multi.add(1, _transitions(1, 0, 5))
+    multi.clear(0)
+    assert multi.size(0) == 0 and multi.size(1) == 5
+    with pytest.raises(ValueError, match="empty"):
+        multi.sample(np.array([0]), 1, np.random.default_rng(0))
+
+
+def test_buffer_state_round_trip() -> None:
+    buf = TaskReplay(2, 1, 10)
+    buf.add(_transitions(1, 2, 13))
+    other = TaskReplay(2, 1, 10)
+    other.load_state_dict(buf.state_dict())
+    a = buf.sample(20, np.random.default_rng(1))
+    b = other.sample(20, np.random.default_rng(1))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_product_of_gaussians_by_hand() -> None:
+    # two factors N(1, 1) and N(3, 3): precision 1 + 1/3 = 4/3 -> var 3/4; mean 3/4 (1/1 + 3/3) = 1.5
+    mu = torch.tensor([[[1.0], [3.0]]])
+    var = torch.tensor([[[1.0], [3.0]]])
+    post = product_of_gaussians(mu, var)
+    assert post.var.item() == pytest.approx(0.75)
+    assert post.mean.item() == pytest.approx(1.5)
+
+
+def test_kl_to_standard_normal_by_hand() -> None:
+    # KL(N(1, 4) || N(0, 1)) = 0.5 (4 + 1 - 1 - ln 4) per dim; two dims summed
+    b = Belief(torch.tensor([[1.0, 0.0]]), torch.tensor([[4.0, 1.0]]))
+    assert b.kl_to_standard_normal().item() == pytest.approx(0.5 * (4 - math.log(4)))
+
+
+def test_named_streams_are_reproducible_and_independent() -> None:
+    assert numpy_stream(3, "replay").integers(1 << 30) == numpy_stream(3, "replay").integers(1 << 30)
+    assert numpy_stream(3, "replay").integers(1 << 30) != numpy_stream(3, "eval").integers(1 << 30)
+    assert numpy_stream(3, "replay").integers(1 << 30) != numpy_stream(4, "replay").integers(1 << 30)
+    a = torch.randn(3, generator=torch_stream(0, "x"))
+    assert torch.equal(a, torch.randn(3, generator=torch_stream(0, "x")))
+
+
+def test_overrides_are_typed_and_refuse_unknown_keys() -> None:
+    cfg = with_overrides(EncoderConfig(), {"hidden": "64,32", "kl_weight": "0.5", "use_next_obs": "true"})
+    assert cfg.hidden == (64, 32) and cfg.kl_weight == 0.5 and cfg.use_next_obs is True
+    with pytest.raises(ValueError, match="unknown config key 'kl_wieght'"):
+        with_overrides(EncoderConfig(), {"kl_wieght": 1})
+    with pytest.raises(ValueError, match="kl_weight must be >= 0"):
+        with_overrides(EncoderConfig(), {"kl_weight": -1})
+    with pytest.raises(ValueError, match="must be a int"):
+        with_overrides(DataConfig(), {"meta_batch": "many"})
+    assert flatten(DataConfig())["meta_batch"] == 16

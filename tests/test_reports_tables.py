@@ -1,0 +1,273 @@
+"""Table 1 and the aggregate table rebuilt from a real SQLite MLflow store.
+
+The fixture store holds, per (method, variant, env, seed), one FINISHED run of budget
+"small" whose evaluation metrics end (at the greatest step) on the values in ``FINALS``;
+plus runs a report must ignore or refuse: unfinished ones, a "smoke" duplicate, a run
+without benchmark tags. Expected numbers are worked out in ``tests/fixtures/reports``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow import MlflowClient
+from mlflow.entities import Metric
+
+from reports.cli import main
+from reports.collect import load_curves, load_runs
+from reports.errors import ReportInputError
+from reports.pipeline import render_all
+from reports.render import MISSING, to_html, to_latex, to_markdown
+from reports.stats import score_matrix
+from reports.tables import build_aggregate, build_table1
+
+GOLDEN = Path(__file__).parent / "fixtures" / "reports" / "table1.md"
+EXPERIMENT = "paper-table"
+SUITES = {"door-close": "metaworld-ml1", "button-press": "metaworld-ml1", "half-cheetah-dir": "mujoco"}
+FINALS: dict[tuple[str, str, str], tuple[list[float], list[float]]] = {
+    # (method, variant, env): (final train score per seed, final test score per seed)
+    ("metacard", "default", "door-close"): ([0.9, 1.0, 0.8], [1.0, 1.0, 1.0]),
+    ("metacard", "default", "button-press"): ([0.5, 0.7, 0.6], [0.4, 0.6, 0.5]),
+    ("metacard", "default", "half-cheetah-dir"): ([-100.0, -80.0, -90.0], [-120.0, -100.0, -110.0]),
+    ("metacard", "no-lcard", "door-close"): ([0.6, 0.7, 0.8], [0.5, 0.5, 0.8]),
+    ("metacard", "no-lcard", "button-press"): ([0.2, 0.2, 0.2], [0.1, 0.2, 0.3]),
+    ("pearl", "default", "door-close"): ([1.0, 1.0, 0.7], [0.9, 0.9, 0.9]),
+    ("pearl", "default", "button-press"): ([0.8, 0.9, 1.0], [0.7, 0.8, 0.9]),
+    ("pearl", "default", "half-cheetah-dir"): ([-50.0, -60.0, -70.0], [-150.0, -140.0, -130.0]),
+    ("sfc", "default", "door-close"): ([0.0, 0.1, 0.2], [0.0, 0.0, 0.3]),
+    ("sfc", "default", "half-cheetah-dir"): ([-200.0, -190.0, -210.0], [-100.0, -90.0, -80.0]),
+    ("rl2", "default", "door-close"): ([0.3, 0.3, 0.3], [0.2, 0.2, 0.2]),
+    ("zeta", "default", "door-close"): ([0.5], [0.4]),
+}
+STEPS = (0, 5_000, 10_000)
+
+
+def _metrics(env: str, seed: int, train: float, test: float) -> list[Metric]:
+    """Curves rising to the final values, logged last step first (so the final value is not
+    the last one logged); seeds evaluate at slightly different steps."""
+    metric = "return" if SUITES[env] == "mujoco" else "success_rate"
+    metrics = []
+    for i, step in enumerate(reversed(STEPS)):
+        fraction = 1.0 - i / 2  # 1, 0.5, 0 for steps 10k, 5k, 0
+        for split, final in (("train", train), ("test", test)):
+            value = final * fraction if metric == "success_rate" else final - 100.0 * (1 - fraction)
+            metrics.append(Metric(f"eval/{split}/{metric}", value, 1_000 + i, step + 10 * seed * (step > 0)))
+    return metrics
+
+
+def _tags(method: str, variant: str, env: str, seed: int, budget: str = "small") -> dict[str, str]:
+    return {
+        "method": method, "variant": variant, "env": env, "suite": SUITES[env], "seed": str(seed),
+        "budget": budget, "config_hash": f"{method}-{variant}-{env}", "git_sha": "abc123",
+    }  # fmt: skip
+
+
+def _log_run(client: MlflowClient, experiment_id: str, tags: dict[str, str], metrics: list[Metric], status: str | None):
+    run_id = client.create_run(experiment_id, tags=tags).info.run_id
+    client.log_batch(run_id, metrics=metrics)
+    if status is not None:
+        client.set_terminated(run_id, status=status)
+    return run_id
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """The fixture store (built once per module: a fresh store costs seconds of migrations)."""
+    root = tmp_path_factory.mktemp("store")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment(EXPERIMENT, artifact_location=str(root / "artifacts"))
+    for (method, variant, env), (train, test) in FINALS.items():
+        for seed, (train_final, test_final) in enumerate(zip(train, test, strict=True)):
+            metrics = _metrics(env, seed, train_final, test_final)
+            _log_run(client, experiment_id, _tags(method, variant, env, seed), metrics, "FINISHED")
+    # Runs a report must leave out by default: running, failed, and a smoke-budget duplicate.
+    _log_run(client, experiment_id, _tags("pearl", "default", "door-close", 3), _metrics("door-close", 3, 0, 0), None)
+    _log_run(
+        client, experiment_id, _tags("pearl", "default", "door-close", 4), _metrics("door-close", 4, 0, 0), "FAILED"
+    )
+    smoke = _tags("metacard", "default", "door-close", 0, budget="smoke")
+    _log_run(client, experiment_id, smoke, _metrics("door-close", 0, 0.0, 0.0), "FINISHED")
+    # A stale value at the final step, logged earlier: the latest timestamp wins.
+    stale = [Metric("eval/test/success_rate", 0.123, 1, 10_000)]
+    tags = _tags("rl2", "default", "button-press", 0)
+    _log_run(client, experiment_id, tags, stale + _metrics("button-press", 0, 0.3, 0.2), "FINISHED")
+    _log_run(client, experiment_id, {"purpose": "report"}, [], "FINISHED")  # not a benchmark run
+    client.create_experiment("other", artifact_location=str(root / "other"))
+    return uri
+
+
+@pytest.fixture(scope="module")
+def runs(store: str):
+    frame = load_runs(store, [EXPERIMENT])
+    return frame[frame["budget"] == "small"]
+
+
+def test_load_runs_reads_finished_benchmark_runs_with_values_at_the_last_step(store: str) -> None:
+    frame = load_runs(store)
+    assert len(frame) == sum(len(train) for train, _ in FINALS.values()) + 2  # + smoke + rl2 button-press
+    assert set(frame["status"]) == {"FINISHED"}
+    assert frame["seed"].dtype == np.int64
+    rl2 = frame[(frame["method"] == "rl2") & (frame["env"] == "button-press")].iloc[0]
+    assert rl2["eval/test/success_rate"] == pytest.approx(0.2)
+    cell = frame[
+        (frame["method"] == "metacard") & (frame["variant"] == "default") & (frame["env"] == "door-close")
+        & (frame["budget"] == "small")
+    ]  # fmt: skip
+    np.testing.assert_allclose(cell.sort_values("seed")["eval/train/success_rate"], [0.9, 1.0, 0.8])
+    assert cell["eval/train/return"].isna().all()
+
+
+def test_load_runs_includes_unfinished_only_on_request(store: str) -> None:
+    statuses = load_runs(store, [EXPERIMENT], include_unfinished=True)["status"]
+    assert sorted(statuses[statuses != "FINISHED"]) == ["FAILED", "RUNNING"]
+
+
+def test_load_runs_rejects_unknown_experiment_and_missing_store(store: str, tmp_path: Path) -> None:
+    with pytest.raises(ReportInputError, match="no experiment named 'nope'"):
+        load_runs(store, ["nope"])
+    with pytest.raises(ReportInputError, match="no MLflow store at"):
+        load_runs(f"sqlite:///{tmp_path / 'absent.db'}")
+    assert not (tmp_path / "absent.db").exists()
+
+
+def test_load_curves_long_form_one_value_per_step(store: str, runs) -> None:
+    curves = load_curves(store, runs=runs)
+    seed1 = curves[
+        (curves["method"] == "pearl") & (curves["env"] == "button-press") & (curves["seed"] == 1)
+        & (curves["split"] == "test")
+    ]  # fmt: skip
+    assert seed1["metric"].unique().tolist() == ["success_rate"]
+    assert seed1["step"].tolist() == [0, 5_010, 10_010]
+    np.testing.assert_allclose(seed1["value"], [0.0, 0.4, 0.8])
+    rl2 = load_curves(store, [EXPERIMENT])
+    rl2 = rl2[(rl2["method"] == "rl2") & (rl2["env"] == "button-press") & (rl2["split"] == "test")]
+    assert rl2.loc[rl2["step"] == 10_000, "value"].tolist() == [pytest.approx(0.2)]
+
+
+def test_table1_markdown_matches_golden(runs) -> None:
+    assert to_markdown(build_table1(runs)) == GOLDEN.read_text(encoding="utf-8")
+
+
+def test_best_mean_per_column_is_marked_in_every_format(runs) -> None:
+    table = build_table1(runs)
+    door_close_train = table.column("Door-Close", "Train")
+    labels = [row.label for row in table.rows]
+    assert [labels[i] for i, cell in enumerate(door_close_train) if cell.best] == ["PEARL", "MetaCARD"]  # a tie
+    assert [cell.text for cell in table.column("Half-Cheetah-Dir", "Test") if cell.best] == ["-90.00 ± 5.77"]
+    assert r"\textbf{100.00 $\pm$ 0.00}" in to_latex(table)
+    assert "<td><b>90.00 ± 10.00</b></td>" in to_html(table)
+
+
+def test_missing_cell_is_a_dash_never_zero(runs) -> None:
+    table = build_table1(runs)
+    sfc = next(row for row in table.rows if row.label == "SFC")
+    cells = dict(zip([(g, s) for g in table.groups for s in table.subcolumns], sfc.cells, strict=True))
+    assert cells[("Button-Press", "Train")].text == MISSING
+    assert cells[("Button-Press", "Test")].value is None
+    assert "0.00 ± 0.00" not in {cell.text for cell in sfc.cells}
+    assert f"<td>{MISSING}</td>" in to_html(table)
+    assert "---" in to_latex(table)
+
+
+def test_unfinished_runs_count_only_when_included(store: str) -> None:
+    def pearl_door_close_train(include_unfinished: bool) -> str:
+        frame = load_runs(store, [EXPERIMENT], include_unfinished=include_unfinished)
+        table = build_table1(frame[frame["budget"] == "small"])
+        row = next(row for row in table.rows if row.label == "PEARL")
+        return table.column("Door-Close", "Train")[table.rows.index(row)].text
+
+    assert pearl_door_close_train(False) == "90.00 ± 10.00"
+    assert pearl_door_close_train(True) == "54.00 ± 22.72"  # + two runs ending at 0
+
+
+def test_two_budgets_in_one_cell_are_refused(store: str) -> None:
+    frame = load_runs(store, [EXPERIMENT])
+    with pytest.raises(ReportInputError, match=r"duplicate runs for metacard/default/door-close/seed 0 .*--budget"):
+        build_table1(frame)
+    with pytest.raises(ValueError, match="duplicate"):
+        score_matrix(frame, "metacard", ["door-close"], "eval/test/success_rate")
+
+
+def test_row_order_is_configurable_and_unknown_methods_are_appended(runs) -> None:
+    labels = [row.label for row in build_table1(runs).rows]
+    assert labels == ["RL²", "PEARL", "SFC", "MetaCARD", "MetaCARD (no-lcard)", "zeta"]
+    reordered = build_table1(runs, method_order=["metacard", "sfc"])
+    assert [row.label for row in reordered.rows] == ["MetaCARD", "MetaCARD (no-lcard)", "SFC", "PEARL", "RL²", "zeta"]
+
+
+def test_aggregate_iqm_and_probability_of_improvement(runs) -> None:
+    ml1 = runs[runs["suite"] == "metaworld-ml1"]
+    table = build_aggregate(ml1, reps=300)
+    rows = {row.label: row for row in table.rows}
+    iqm_train = table.groups.index("IQM success rate (%)") * 2
+    # MetaCARD train, seeds x envs: 90, 100, 80 | 50, 70, 60 -> drop 50 and 100 -> mean 75.
+    assert rows["MetaCARD"].cells[iqm_train].text.startswith("75.00 [")
+    poi_test = table.groups.index("P(MetaCARD > row)") * 2 + 1
+    # Test: door-close 100s beat 90s (1.0); button-press 40/60/50 vs 70/80/90 (0.0) -> 0.5.
+    assert rows["PEARL"].cells[poi_test].text.startswith("0.50 [")
+    assert rows["MetaCARD"].cells[poi_test].text == MISSING
+    assert rows["SFC"].cells[iqm_train].text == MISSING
+    assert any("SFC (train)" in note and "button-press/seed 0" in note for note in table.notes)
+    with pytest.raises(ReportInputError, match="not comparable"):
+        two_envs = runs[runs["suite"] == "mujoco"].assign(env=lambda f: np.where(f["seed"] == 0, "ant-goal", f["env"]))
+        build_aggregate(two_envs)
+
+
+def test_render_all_writes_tables_and_figures(store: str, tmp_path: Path) -> None:
+    written = render_all(store, tmp_path / "out", [EXPERIMENT], budget="small", reps=200)
+    assert set(written) == {
+        "table1.md", "table1.tex", "table1.html", "aggregate.md", "curves_ml1.png", "curves_mujoco.png", "ablation.png"
+    }  # fmt: skip
+    assert written["table1.md"].read_text(encoding="utf-8") == GOLDEN.read_text(encoding="utf-8")
+    for name in ("curves_ml1.png", "curves_mujoco.png", "ablation.png"):
+        assert written[name].read_bytes().startswith(b"\x89PNG")
+    assert "## metaworld-ml1" in written["aggregate.md"].read_text(encoding="utf-8")
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        (["--experiment", "nope"], "no experiment named 'nope'"),
+        (["--experiment", "other"], "no FINISHED runs in experiments ['other']"),
+        (["--budget", "paper"], "no FINISHED runs in the store with budget paper"),
+        ([], "duplicate runs"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_code_2(store: str, tmp_path: Path, capsys, arguments, message) -> None:
+    code = main(["table", "--tracking-uri", store, "--out", str(tmp_path), *arguments])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("reports: error: ") and message in err
+    assert err.count("\n") == 1
+
+
+def test_cli_table_prints_written_files(store: str, tmp_path: Path, capsys) -> None:
+    arguments = ["--experiment", EXPERIMENT, "--budget", "small", "--envs", "door-close", "--methods", "pearl", "sfc"]
+    assert main(["table", "--tracking-uri", store, "--out", str(tmp_path), "--reps", "100", *arguments]) == 0
+    printed = capsys.readouterr().out.split()
+    assert sorted(Path(p).name for p in printed) == [
+        "aggregate.md",
+        "curves_ml1.png",
+        "table1.html",
+        "table1.md",
+        "table1.tex",
+    ]
+    assert "PEARL" in (tmp_path / "table1.md").read_text(encoding="utf-8")
+
+
+def test_python_m_reports_missing_store_exits_2_without_traceback(tmp_path: Path) -> None:
+    missing = f"sqlite:///{tmp_path / 'absent.db'}"
+    done = subprocess.run(
+        [sys.executable, "-m", "reports", "table", "--tracking-uri", missing], capture_output=True, text=True,
+        cwd=Path(__file__).parents[1], check=False,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        f"reports: error: no MLflow store at {tmp_path / 'absent.db'} (from {missing})"
+    ]

@@ -11,7 +11,8 @@ import json
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,10 @@ class RunOptions:
     fresh: bool = False
     """Ignore (and overwrite) an existing checkpoint and start a new MLflow run."""
     progress: bool = True
+    tags: Mapping[str, str] = field(default_factory=dict)
+    """Extra MLflow tags, e.g. ``{"mlflow.parentRunId": ...}`` to nest the run under a study's parent run."""
+    on_iteration: Callable[[IterationLog], None] | None = None
+    """Called after every logged iteration (Optuna reports and prunes here; raising stops the run as FAILED)."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +95,7 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
         trainer.load_state_dict(state["trainer"])
         tracker.resume(state["run_id"])
     else:
-        tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", _tags(cfg), cfg.params())
+        tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", {**_tags(cfg), **opts.tags}, cfg.params())
         tracker.log_dict(json.loads(to_json(cfg)), "config.json")
     try:
         metrics = _train(cfg, opts, trainer, tracker, ckpt_path)
@@ -125,6 +130,8 @@ def _train(cfg: RunConfig, opts: RunOptions, trainer: Trainer, tracker: Tracker,
         last.update(log.metrics)
         if log.evals:
             _log_latents(tracker, log)
+        if opts.on_iteration is not None:
+            opts.on_iteration(log)
         if log.iteration % sch.checkpoint_every == 0 or log.iteration == sch.num_iterations:
             checkpoint.save(
                 ckpt_path,

@@ -76,9 +76,11 @@ def _log_run(client: MlflowClient, experiment_id: str, tags: dict[str, str], met
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory: pytest.TempPathFactory) -> str:
-    """The fixture store (built once per module: a fresh store costs seconds of migrations)."""
+def store(tmp_path_factory: pytest.TempPathFactory, _mlflow_template: Path) -> str:
+    """The fixture store, filled once per module in a copy of the session's migrated store
+    (``tests/conftest.py``; migrating a fresh one costs seconds)."""
     root = tmp_path_factory.mktemp("store")
+    shutil.copy(_mlflow_template, root / "mlflow.db")
     uri = f"sqlite:///{root / 'mlflow.db'}"
     client = MlflowClient(tracking_uri=uri)
     experiment_id = client.create_experiment(EXPERIMENT, artifact_location=str(root / "artifacts"))
@@ -213,7 +215,7 @@ def test_aggregate_iqm_and_probability_of_improvement(runs) -> None:
     assert rows["PEARL"].cells[poi_test].text.startswith("0.50 [")
     assert rows["MetaCARD"].cells[poi_test].text == MISSING
     assert rows["SFC"].cells[iqm_train].text == MISSING
-    assert any("SFC (train)" in note and "button-press/seed 0" in note for note in table.notes)
+    assert any(note.startswith("SFC: ") and "button-press/seed 0" in note for note in table.notes)
     with pytest.raises(ReportInputError, match="not comparable"):
         two_envs = runs[runs["suite"] == "mujoco"].assign(env=lambda f: np.where(f["seed"] == 0, "ant-goal", f["env"]))
         build_aggregate(two_envs)
@@ -261,13 +263,11 @@ def test_cli_table_prints_written_files(store: str, tmp_path: Path, capsys) -> N
     assert "PEARL" in (tmp_path / "table1.md").read_text(encoding="utf-8")
 
 
-def test_python_m_reports_missing_store_exits_2_without_traceback(tmp_path: Path) -> None:
-    missing = f"sqlite:///{tmp_path / 'absent.db'}"
+def test_python_m_reports_runs_the_cli(tmp_path: Path) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "reports", "table", "--tracking-uri", missing], capture_output=True, text=True,
-        cwd=Path(__file__).parents[1], check=False,
+        [sys.executable, "-m", "reports", "table"], capture_output=True, text=True, cwd=Path(__file__).parents[1],
+        check=False,
     )  # fmt: skip
     assert done.returncode == 2
-    assert done.stderr.strip().splitlines() == [
-        f"reports: error: no MLflow store at {tmp_path / 'absent.db'} (from {missing})"
-    ]
+    assert "the following arguments are required: --tracking-uri" in done.stderr
+    assert "Traceback" not in done.stderr

@@ -1,0 +1,212 @@
+"""Tracked runs -> tidy pandas frames, from any MLflow store.
+
+Schema read (what the harness writes): one run per (method, variant, env, seed, budget)
+with tags ``method, variant, env, suite, seed, budget, config_hash, git_sha``; metrics
+``eval/{train,test}/{success_rate,return}`` stepped by environment steps; an optional
+``latents.npz`` artifact. Runs lacking one of ``REQUIRED_TAGS`` (a tuning study's parent
+run, a report run) are not benchmark runs and are skipped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from urllib.parse import urlparse
+
+import pandas as pd
+from mlflow import MlflowClient
+from mlflow.entities import Run, ViewType
+from mlflow.exceptions import MlflowException
+
+from reports.errors import ReportInputError
+from reports.labels import SPLITS
+
+REQUIRED_TAGS: tuple[str, ...] = ("method", "variant", "env", "suite", "seed", "budget")
+OPTIONAL_TAGS: tuple[str, ...] = ("config_hash", "git_sha")
+
+EVAL_METRICS: tuple[str, ...] = tuple(
+    f"eval/{split}/{metric}" for split in SPLITS for metric in ("success_rate", "return")
+)
+RUN_COLUMNS: tuple[str, ...] = ("run_id", "experiment", "status") + REQUIRED_TAGS + OPTIONAL_TAGS + EVAL_METRICS
+CURVE_COLUMNS: tuple[str, ...] = (
+    "run_id", "method", "variant", "env", "suite", "seed", "budget", "split", "metric", "step", "value"
+)  # fmt: skip
+
+_PAGE_SIZE = 1000
+
+
+def metric_key(split: str, metric: str) -> str:
+    """The tracked key of an evaluation metric, e.g. ``eval/test/success_rate``."""
+    return f"eval/{split}/{metric}"
+
+
+@contextmanager
+def _tracking_errors(tracking_uri: str) -> Iterator[None]:
+    """Turn store failures (unreachable server, bad URI, schema errors) into one clear error."""
+    try:
+        yield
+    except MlflowException as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ReportInputError(f"cannot read MLflow store {tracking_uri}: {first_line}") from error
+
+
+def connect(tracking_uri: str) -> MlflowClient:
+    """A client for ``tracking_uri``. A local store (``sqlite:///path``, a folder) must
+    exist: MLflow would silently create an empty one, and an empty table is worse than an
+    error."""
+    scheme = urlparse(tracking_uri).scheme
+    if scheme == "sqlite":
+        path = Path(tracking_uri.removeprefix("sqlite:///").split("?")[0])
+        if not path.is_file():
+            raise ReportInputError(f"no MLflow store at {path} (from {tracking_uri})")
+    elif scheme in ("", "file") and not Path(urlparse(tracking_uri).path).is_dir():
+        raise ReportInputError(f"no MLflow store at {tracking_uri}")
+    with _tracking_errors(tracking_uri):
+        return MlflowClient(tracking_uri=tracking_uri)
+
+
+def _experiments(client: MlflowClient, experiment_names: Sequence[str] | None) -> dict[str, str]:
+    """Experiment id -> name: the named ones (each must exist), or all active ones."""
+    if experiment_names is not None:
+        found = {}
+        for name in experiment_names:
+            experiment = client.get_experiment_by_name(name)
+            if experiment is None:
+                raise ReportInputError(f"no experiment named {name!r} in the store")
+            found[experiment.experiment_id] = name
+        return found
+    found, token = {}, None
+    while True:
+        page = client.search_experiments(max_results=_PAGE_SIZE, page_token=token)
+        found.update({experiment.experiment_id: experiment.name for experiment in page})
+        token = page.token
+        if not token:
+            return found
+
+
+def _search_runs(client: MlflowClient, experiment_ids: list[str], include_unfinished: bool) -> list[Run]:
+    """All active runs of the experiments, FINISHED ones only unless ``include_unfinished``."""
+    query = "" if include_unfinished else "attributes.status = 'FINISHED'"
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            experiment_ids,
+            filter_string=query,
+            run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=_PAGE_SIZE,
+            page_token=token,
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _run_row(run: Run, experiment_names: dict[str, str]) -> dict[str, object] | None:
+    tags = run.data.tags
+    if any(tag not in tags for tag in REQUIRED_TAGS):
+        return None
+    try:
+        seed = int(tags["seed"])
+    except ValueError as error:
+        raise ReportInputError(f"run {run.info.run_id} has a non-integer seed tag {tags['seed']!r}") from error
+    row: dict[str, object] = {
+        "run_id": run.info.run_id,
+        "experiment": experiment_names[run.info.experiment_id],
+        "status": run.info.status,
+    }
+    row.update({tag: tags[tag] for tag in REQUIRED_TAGS})
+    row["seed"] = seed
+    row.update({tag: tags.get(tag) for tag in OPTIONAL_TAGS})
+    # MLflow keeps as a run's metric the value at the greatest step (ties: the latest
+    # timestamp), i.e. the final value; no history fetch is needed.
+    row.update({key: run.data.metrics.get(key, float("nan")) for key in EVAL_METRICS})
+    return row
+
+
+def load_runs(
+    tracking_uri: str,
+    experiment_names: Sequence[str] | None = None,
+    include_unfinished: bool = False,
+) -> pd.DataFrame:
+    """One row per benchmark run: ``RUN_COLUMNS`` (tags, ``seed`` as int, and the final
+    value of each ``EVAL_METRICS`` key, NaN where the run never logged it).
+
+    ``experiment_names=None`` reads every active experiment. Only FINISHED runs are kept
+    unless ``include_unfinished``. Raises ``ReportInputError`` for an unreachable store or
+    an unknown experiment.
+    """
+    client = connect(tracking_uri)
+    with _tracking_errors(tracking_uri):
+        names = _experiments(client, experiment_names)
+        runs = _search_runs(client, list(names), include_unfinished) if names else []
+    rows = [row for row in (_run_row(run, names) for run in runs) if row is not None]
+    frame = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    frame["seed"] = frame["seed"].astype(int)
+    return frame.sort_values(["method", "variant", "env", "seed", "budget"], ignore_index=True)
+
+
+def load_curves(
+    tracking_uri: str,
+    experiment_names: Sequence[str] | None = None,
+    include_unfinished: bool = False,
+    runs: pd.DataFrame | None = None,
+) -> pd.DataFrame:
+    """Evaluation histories in long form: ``CURVE_COLUMNS``, one row per (run, split,
+    metric, step); ``step`` is environment steps. A step logged twice keeps its latest value.
+
+    ``runs``: a (possibly filtered) frame from ``load_runs``; when given, exactly its runs
+    are read and ``experiment_names``/``include_unfinished`` are not used.
+    """
+    if runs is None:
+        runs = load_runs(tracking_uri, experiment_names, include_unfinished)
+    client = connect(tracking_uri)
+    parts = []
+    with _tracking_errors(tracking_uri):
+        for run in runs.to_dict("records"):
+            for key in EVAL_METRICS:
+                if pd.isna(run[key]):
+                    continue  # the run never logged it: no history to fetch
+                history = client.get_metric_history(run["run_id"], key)
+                _, split, metric = key.split("/")
+                points = pd.DataFrame(
+                    [(point.step, point.timestamp, point.value) for point in history],
+                    columns=["step", "timestamp", "value"],
+                )
+                points = points.sort_values(["step", "timestamp"]).drop_duplicates("step", keep="last")
+                tags = {
+                    column: run[column] for column in ("run_id", "method", "variant", "env", "suite", "seed", "budget")
+                }
+                parts.append(points.drop(columns="timestamp").assign(**tags, split=split, metric=metric))
+    if not parts:
+        return pd.DataFrame(columns=list(CURVE_COLUMNS))
+    return pd.concat(parts, ignore_index=True)[list(CURVE_COLUMNS)]
+
+
+def filter_runs(
+    frame: pd.DataFrame,
+    budget: str | None = None,
+    methods: Sequence[str] | None = None,
+    envs: Sequence[str] | None = None,
+) -> pd.DataFrame:
+    """Rows of a ``load_runs`` (or ``load_curves``) frame matching every filter given."""
+    keep = pd.Series(True, index=frame.index)
+    if budget is not None:
+        keep &= frame["budget"] == budget
+    if methods is not None:
+        keep &= frame["method"].isin(methods)
+    if envs is not None:
+        keep &= frame["env"].isin(envs)
+    return frame[keep]
+
+
+def download_artifact(tracking_uri: str, run_id: str, artifact_path: str, dst_dir: Path) -> Path | None:
+    """Download one run artifact into ``dst_dir``; None if the run has no such artifact."""
+    client = connect(tracking_uri)
+    with _tracking_errors(tracking_uri):
+        parent = str(Path(artifact_path).parent)
+        listed = {info.path for info in client.list_artifacts(run_id, None if parent == "." else parent)}
+        if artifact_path not in listed:
+            return None
+        return Path(client.download_artifacts(run_id, artifact_path, str(dst_dir)))

@@ -1,0 +1,113 @@
+"""Names, orders and score definitions shared by tables and figures.
+
+Everything is keyed by the run tags the harness writes (``method``, ``variant``, ``env``,
+``suite``). Unknown methods and envs are appended after the known ones, so a method or
+task added later shows up without code changes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+PAPER_METHOD_ORDER: tuple[str, ...] = ("rl2", "varibad", "ccm", "pearl", "sfc", "metacard")
+"""Row order of the paper's Table 1."""
+
+METHOD_LABELS: dict[str, str] = {
+    "rl2": "RL²",
+    "varibad": "variBAD",
+    "ccm": "CCM",
+    "pearl": "PEARL",
+    "sfc": "SFC",
+    "metacard": "MetaCARD",
+}
+"""Display names; a method tag not listed here is shown as is."""
+
+ML1_ENVS: tuple[str, ...] = (
+    "door-unlock",
+    "faucet-close",
+    "door-close",
+    "button-press",
+    "plate-slide",
+    "door-lock",
+    "handle-press",
+    "plate-slide-back",
+)
+"""The 8 ML1 tasks in the paper's column order (Table 1, Fig. 2)."""
+
+MUJOCO_ENVS: tuple[str, ...] = (
+    "half-cheetah-dir",
+    "ant-goal",
+    "half-cheetah-mass",
+    "walker-rand-params",
+    "half-cheetah-dir-mass",
+    "half-cheetah-dir-damp",
+)
+"""The MuJoCo tasks in the paper's figure order (Figs. 3-5)."""
+
+PAPER_ENV_ORDER: tuple[str, ...] = ML1_ENVS + MUJOCO_ENVS
+
+DEFAULT_VARIANT = "default"
+
+SPLITS: tuple[str, ...] = ("train", "test")
+
+SUITE_SHORT_NAMES: dict[str, str] = {"metaworld-ml1": "ml1", "mujoco": "mujoco", "toy": "toy"}
+"""Short suite names used in file names (``curves_ml1.png``); other suites keep their tag."""
+
+
+@dataclass(frozen=True)
+class ScoreSpec:
+    """How an env is scored in tables and figures."""
+
+    metric: str
+    """Metric name inside ``eval/{split}/{metric}``."""
+    scale: float
+    """Factor applied before display (100 turns a success fraction into percent)."""
+    unit: str
+    """Axis and caption label."""
+    bounds: tuple[float, float] | None = None
+    """Range of possible displayed values, if bounded (confidence bands are clipped to it)."""
+
+
+SUCCESS_PERCENT = ScoreSpec(metric="success_rate", scale=100.0, unit="success rate (%)", bounds=(0.0, 100.0))
+AVERAGE_RETURN = ScoreSpec(metric="return", scale=1.0, unit="average return")
+
+RETURN_SUITES: frozenset[str] = frozenset({"mujoco"})
+"""Suites scored by average return (the paper's MuJoCo figures); all others by success rate."""
+
+
+def score_spec(suite: str) -> ScoreSpec:
+    """The score of an env of ``suite``: return for MuJoCo, success rate in percent otherwise."""
+    return AVERAGE_RETURN if suite in RETURN_SUITES else SUCCESS_PERCENT
+
+
+def suite_short_name(suite: str) -> str:
+    return SUITE_SHORT_NAMES.get(suite, suite)
+
+
+def ordered(items: Iterable[str], order: Sequence[str]) -> list[str]:
+    """Distinct ``items``: those in ``order`` first, in that order, then the rest sorted."""
+    present = set(items)
+    known = [item for item in order if item in present]
+    return known + sorted(present - set(order))
+
+
+def ordered_rows(
+    pairs: Iterable[tuple[str, str]], method_order: Sequence[str] = PAPER_METHOD_ORDER
+) -> list[tuple[str, str]]:
+    """Distinct (method, variant) pairs: methods by ``ordered``, the default variant first
+    within a method, then its other variants sorted."""
+    pairs = set(pairs)
+    rank = {method: i for i, method in enumerate(ordered((m for m, _ in pairs), method_order))}
+    return sorted(pairs, key=lambda mv: (rank[mv[0]], mv[1] != DEFAULT_VARIANT, mv[1]))
+
+
+def method_label(method: str, variant: str = DEFAULT_VARIANT) -> str:
+    """Row label, e.g. ``"MetaCARD"`` or ``"MetaCARD (no-lcard)"``."""
+    name = METHOD_LABELS.get(method, method)
+    return name if variant == DEFAULT_VARIANT else f"{name} ({variant})"
+
+
+def env_label(env: str) -> str:
+    """Column label in the paper's spelling: ``"door-close"`` -> ``"Door-Close"``."""
+    return "-".join(part.capitalize() for part in env.split("-"))

@@ -1,0 +1,170 @@
+"""Learning curves (Figs. 2-5) and the L_CARD ablation (Fig. 7) from ``load_curves`` frames.
+
+Each line is the mean over seeds with a 95 % Student-t confidence band (mean ± t·SE over
+seeds; with 3 seeds a bootstrap would be too narrow), clipped to the score's range (0-100 %
+for success rates). Seeds are evaluated at slightly different env steps, so each seed is
+linearly interpolated onto a common grid spanning the steps all seeds reached (never
+extrapolated). Figures are ``matplotlib.figure.Figure`` objects on the Agg canvas (no
+pyplot state); save them with ``savefig``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+from reports.errors import ReportInputError
+from reports.labels import (
+    DEFAULT_VARIANT,
+    PAPER_ENV_ORDER,
+    PAPER_METHOD_ORDER,
+    env_label,
+    method_label,
+    ordered,
+    score_spec,
+)
+from reports.stats import t_interval
+
+_COLOURS = tuple(f"C{i}" for i in range(10))
+
+
+@dataclass(frozen=True)
+class CurveBand:
+    """Mean curve and confidence band over seeds on a common step grid."""
+
+    steps: np.ndarray  # [P] env steps
+    mean: np.ndarray  # [P]
+    low: np.ndarray  # [P]
+    high: np.ndarray  # [P]
+    n_seeds: int
+
+
+def curve_band(curve: pd.DataFrame, num_points: int = 100, alpha: float = 0.05, scale: float = 1.0) -> CurveBand:
+    """Band of one curve: ``curve`` holds the ``load_curves`` rows of one (method, variant,
+    env, split, metric), one or more seeds. The grid is ``num_points`` steps from the
+    latest first step to the earliest last step over seeds; values are multiplied by
+    ``scale``. One seed gives a band of zero width."""
+    per_seed = [group.sort_values("step") for _, group in curve.groupby("seed")]
+    if not per_seed:
+        raise ReportInputError("curve_band of an empty curve")
+    start = max(group["step"].iloc[0] for group in per_seed)
+    stop = min(group["step"].iloc[-1] for group in per_seed)
+    if stop < start:
+        raise ReportInputError("the seeds' evaluation steps do not overlap")
+    grid = np.linspace(start, stop, num_points) if stop > start else np.array([float(start)])  # [P]
+    values = np.stack([np.interp(grid, group["step"], group["value"]) for group in per_seed]) * scale  # [S, P]
+    mean, low, high = t_interval(values, alpha)
+    return CurveBand(grid, mean, low, high, len(per_seed))
+
+
+def _grid(n_panels: int, panel_size: tuple[float, float] = (3.6, 2.8)) -> tuple[Figure, list[Axes]]:
+    """A figure with ``n_panels`` axes in rows of at most 4, as square as that allows."""
+    n_rows = math.ceil(n_panels / 4)
+    n_cols = math.ceil(n_panels / n_rows)
+    figure = Figure(figsize=(panel_size[0] * n_cols, panel_size[1] * n_rows + 0.6), layout="constrained")
+    axes = figure.subplots(n_rows, n_cols, squeeze=False).ravel().tolist()
+    for unused in axes[n_panels:]:
+        unused.set_visible(False)
+    return figure, axes[:n_panels]
+
+
+def _draw(axes: Axes, band: CurveBand, label: str, colour: str, bounds: tuple[float, float] | None) -> None:
+    low, high = (band.low, band.high) if bounds is None else (np.clip(band.low, *bounds), np.clip(band.high, *bounds))
+    axes.plot(band.steps, band.mean, color=colour, label=label, linewidth=1.5)
+    axes.fill_between(band.steps, low, high, color=colour, alpha=0.2, linewidth=0)
+
+
+def _panels(
+    curves: pd.DataFrame,
+    envs: Sequence[str],
+    split: str,
+    lines: Sequence[tuple[str, str, str, str]],
+    num_points: int,
+    title: str,
+) -> Figure:
+    """One panel per env; ``lines`` are (method, variant, label, colour) drawn where present."""
+    figure, axes_list = _grid(len(envs))
+    for axes, env in zip(axes_list, envs, strict=True):
+        env_curves = curves[(curves["env"] == env) & (curves["split"] == split)]
+        spec = score_spec(env_curves["suite"].iloc[0])
+        env_curves = env_curves[env_curves["metric"] == spec.metric]
+        for method, variant, label, colour in lines:
+            line = env_curves[(env_curves["method"] == method) & (env_curves["variant"] == variant)]
+            if not line.empty:
+                _draw(axes, curve_band(line, num_points, scale=spec.scale), label, colour, spec.bounds)
+        axes.set_title(env_label(env))
+        axes.set_xlabel("environment steps")
+        axes.set_ylabel(spec.unit)
+        axes.grid(alpha=0.3)
+    handles, labels = {}, []
+    for axes in axes_list:
+        for handle, label in zip(*axes.get_legend_handles_labels(), strict=True):
+            if label not in handles:
+                handles[label] = handle
+                labels.append(label)
+    figure.legend([handles[label] for label in labels], labels, loc="outside lower center", ncols=min(len(labels), 6))
+    figure.suptitle(title)
+    return figure
+
+
+def _envs_with(curves: pd.DataFrame, envs: Sequence[str] | None, split: str) -> list[str]:
+    present = curves.loc[curves["split"] == split, "env"]
+    chosen = ordered(present, PAPER_ENV_ORDER)
+    chosen = chosen if envs is None else [env for env in envs if env in set(chosen)]
+    if not chosen:
+        raise ReportInputError(f"no {split} curves to plot")
+    return chosen
+
+
+def plot_learning_curves(
+    curves: pd.DataFrame,
+    envs: Sequence[str] | None = None,
+    split: str = "test",
+    variant: str = DEFAULT_VARIANT,
+    method_order: Sequence[str] = PAPER_METHOD_ORDER,
+    num_points: int = 100,
+    title: str | None = None,
+) -> Figure:
+    """Fig. 2 style grid: one panel per env (paper order, or ``envs``), one line per method
+    (its ``variant`` runs), the env's score (success % or return) on ``split`` tasks vs env
+    steps. Colours follow ``method_order`` over all methods in ``curves``, so the same
+    method has the same colour in every figure made from one frame."""
+    envs = _envs_with(curves, envs, split)
+    methods = ordered(curves["method"], method_order)
+    lines = [(method, variant, method_label(method), _COLOURS[i % len(_COLOURS)]) for i, method in enumerate(methods)]
+    return _panels(curves, envs, split, lines, num_points, title or f"Meta-{split} performance")
+
+
+def plot_ablation(
+    curves: pd.DataFrame,
+    envs: Sequence[str] | None = None,
+    method: str = "metacard",
+    variants: Sequence[str] = (DEFAULT_VARIANT, "no-lcard"),
+    split: str = "test",
+    num_points: int = 100,
+) -> Figure:
+    """Fig. 7 style: ``method`` under each of ``variants`` (default: with and without
+    L_CARD), one panel per env where every variant has curves."""
+    runs = curves[(curves["method"] == method) & (curves["split"] == split)]
+    complete = [
+        env
+        for env in ordered(runs["env"], PAPER_ENV_ORDER)
+        if set(variants) <= set(runs.loc[runs["env"] == env, "variant"])
+    ]
+    if not complete:
+        raise ReportInputError(f"no env has {method} curves for all of {list(variants)}")
+    envs = complete if envs is None else [env for env in envs if env in complete]
+    if not envs:
+        raise ReportInputError(f"none of the requested envs has {method} curves for all of {list(variants)}")
+    lines = [
+        (method, variant, method_label(method, variant), _COLOURS[i % len(_COLOURS)])
+        for i, variant in enumerate(variants)
+    ]
+    title = "Ablation: " + " vs ".join(label for _, _, label, _ in lines)
+    return _panels(runs, envs, split, lines, num_points, title)

@@ -1,0 +1,149 @@
+"""A results table as data, and its Markdown, LaTeX and HTML renderings.
+
+Layout (the paper's Table 1): a row header column, then column *groups* (one per env)
+each split into the same *subcolumns* (Train, Test). Cells hold already formatted text
+and whether they are the best of their column; renderers only mark and escape.
+"""
+
+from __future__ import annotations
+
+import html
+from dataclasses import dataclass
+
+MISSING = "—"
+"""Text of a cell without data; never 0."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One table entry."""
+
+    text: str
+    """Formatted value, e.g. ``"99.73 ± 0.31"``, or ``MISSING``."""
+    value: float | None = None
+    """The number the column is ranked by (a mean, an IQM); None when missing or unranked."""
+    best: bool = False
+    """Marked (bold) as the best of its column."""
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    cells: tuple[Cell, ...]
+    """len(groups) * len(subcolumns) cells, group-major: (g0 s0, g0 s1, g1 s0, ...)."""
+
+
+@dataclass(frozen=True)
+class Table:
+    caption: str
+    row_header: str
+    groups: tuple[str, ...]
+    subcolumns: tuple[str, ...]
+    rows: tuple[Row, ...]
+    notes: tuple[str, ...] = ()
+    """Lines printed under the table (why a cell is missing, how cells were computed)."""
+
+    def __post_init__(self) -> None:
+        width = len(self.groups) * len(self.subcolumns)
+        for row in self.rows:
+            if len(row.cells) != width:
+                raise ValueError(f"row {row.label!r} has {len(row.cells)} cells, expected {width}")
+
+    def column(self, group: str, subcolumn: str) -> tuple[Cell, ...]:
+        """The cells of one column, top to bottom."""
+        index = self.groups.index(group) * len(self.subcolumns) + self.subcolumns.index(subcolumn)
+        return tuple(row.cells[index] for row in self.rows)
+
+
+def to_markdown(table: Table) -> str:
+    """GitHub Markdown; the two header levels are joined ("Door-Close Train"), best cells **bold**."""
+    header = [table.row_header] + [f"{group} {sub}" for group in table.groups for sub in table.subcolumns]
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" + "---:|" * (len(header) - 1),
+    ]
+    for row in table.rows:
+        cells = [f"**{cell.text}**" if cell.best else cell.text for cell in row.cells]
+        lines.append("| " + " | ".join([row.label, *cells]) + " |")
+    lines += ["", table.caption]
+    lines += [f"- {note}" for note in table.notes]
+    return "\n".join(lines) + "\n"
+
+
+_LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    "±": r"$\pm$",
+    "²": r"$^2$",
+    "—": "---",
+}
+
+
+def _latex(text: str) -> str:
+    return "".join(_LATEX_SPECIAL.get(char, char) for char in text)
+
+
+def to_latex(table: Table) -> str:
+    """A ``table`` float with a booktabs ``tabular`` (needs ``\\usepackage{booktabs}``);
+    best cells in ``\\textbf{}``; ASCII-only output."""
+    n_sub = len(table.subcolumns)
+    spec = "l" + ("c" * n_sub) * len(table.groups)
+    group_header = " & ".join([""] + [rf"\multicolumn{{{n_sub}}}{{c}}{{{_latex(group)}}}" for group in table.groups])
+    rules = " ".join(rf"\cmidrule(lr){{{2 + i * n_sub}-{1 + (i + 1) * n_sub}}}" for i in range(len(table.groups)))
+    sub_header = " & ".join(
+        [_latex(table.row_header)] + [_latex(sub) for _ in table.groups for sub in table.subcolumns]
+    )
+    lines = [
+        r"\begin{table}[t]",
+        r"\centering",
+        rf"\begin{{tabular}}{{{spec}}}",
+        r"\toprule",
+        group_header + r" \\",
+        rules,
+        sub_header + r" \\",
+        r"\midrule",
+    ]
+    for row in table.rows:
+        cells = [rf"\textbf{{{_latex(c.text)}}}" if c.best else _latex(c.text) for c in row.cells]
+        lines.append(" & ".join([_latex(row.label), *cells]) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    caption = " ".join([table.caption, *table.notes])
+    lines += [rf"\caption{{{_latex(caption)}}}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def to_html(table: Table) -> str:
+    """A standalone ``<table>`` with a two-row header; best cells in ``<b>``."""
+    n_sub = len(table.subcolumns)
+    esc = html.escape
+    group_cells = "".join(f'<th colspan="{n_sub}">{esc(group)}</th>' for group in table.groups)
+    sub_cells = "".join(f"<th>{esc(sub)}</th>" for _ in table.groups for sub in table.subcolumns)
+    lines = [
+        "<table>",
+        f"<caption>{esc(table.caption)}</caption>",
+        "<thead>",
+        f'<tr><th rowspan="2">{esc(table.row_header)}</th>{group_cells}</tr>',
+        f"<tr>{sub_cells}</tr>",
+        "</thead>",
+        "<tbody>",
+    ]
+    for row in table.rows:
+        cells = "".join(
+            f"<td><b>{esc(cell.text)}</b></td>" if cell.best else f"<td>{esc(cell.text)}</td>" for cell in row.cells
+        )
+        lines.append(f"<tr><th>{esc(row.label)}</th>{cells}</tr>")
+    lines.append("</tbody>")
+    if table.notes:
+        notes = "<br>".join(esc(note) for note in table.notes)
+        width = 1 + n_sub * len(table.groups)
+        lines.append(f'<tfoot><tr><td colspan="{width}">{notes}</td></tr></tfoot>')
+    lines.append("</table>")
+    return "\n".join(lines) + "\n"

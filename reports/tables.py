@@ -1,0 +1,267 @@
+"""Table 1 of the paper (final score per method and env, Train and Test, mean ± SE over
+seeds) and the aggregate table beyond it (IQM with stratified-bootstrap CIs, probability
+of improvement of MetaCARD over each baseline). Both are ``render.Table`` values; render
+them with ``to_markdown``, ``to_latex`` or ``to_html``.
+
+Input: a ``collect.load_runs`` frame, already filtered to one budget/study (a cell with
+two runs raises ``ReportInputError``).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from reports.collect import metric_key
+from reports.errors import ReportInputError
+from reports.labels import (
+    AVERAGE_RETURN,
+    DEFAULT_VARIANT,
+    PAPER_ENV_ORDER,
+    PAPER_METHOD_ORDER,
+    SPLITS,
+    SUCCESS_PERCENT,
+    ScoreSpec,
+    env_label,
+    method_label,
+    ordered,
+    ordered_rows,
+    score_spec,
+)
+from reports.render import MISSING, Cell, Row, Table, to_html, to_latex, to_markdown
+from reports.stats import (
+    iqm,
+    mean_and_se,
+    probability_of_improvement,
+    probability_of_improvement_ci,
+    require_unique_cells,
+    score_matrix,
+    stratified_bootstrap_ci,
+)
+
+__all__ = [
+    "build_aggregate",
+    "build_table1",
+    "env_scores",
+    "summarise_final",
+    "to_html",
+    "to_latex",
+    "to_markdown",
+]
+
+SUBCOLUMNS: tuple[str, ...] = tuple(split.capitalize() for split in SPLITS)
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "method", "variant", "label", "env", "suite", "split", "metric", "n_seeds", "mean", "se"
+)  # fmt: skip
+
+
+def env_scores(frame: pd.DataFrame, envs: Sequence[str]) -> dict[str, ScoreSpec]:
+    """The score of each env, from its ``suite`` tag; raises if an env has several suites."""
+    specs = {}
+    for env in envs:
+        suites = frame.loc[frame["env"] == env, "suite"].unique()
+        if len(suites) > 1:
+            raise ReportInputError(f"env {env!r} is tagged with several suites: {sorted(suites)}")
+        if len(suites) == 0:
+            raise ReportInputError(f"no runs for env {env!r}")
+        specs[env] = score_spec(suites[0])
+    return specs
+
+
+def _select_envs(frame: pd.DataFrame, envs: Sequence[str] | None) -> list[str]:
+    return ordered(frame["env"], PAPER_ENV_ORDER) if envs is None else list(envs)
+
+
+def summarise_final(frame: pd.DataFrame, envs: Sequence[str] | None = None) -> pd.DataFrame:
+    """Mean and standard error over seeds of the final score of every (method, variant,
+    env, split), scaled for display (success in percent, return as is).
+
+    Returns ``SUMMARY_COLUMNS``, one row per cell with at least one run; seeds without
+    the metric (NaN) are not counted.
+    """
+    require_unique_cells(frame)
+    envs = _select_envs(frame, envs)
+    records = []
+    for env, spec in env_scores(frame, envs).items():
+        env_rows = frame[frame["env"] == env]
+        for split in SPLITS:
+            key = metric_key(split, spec.metric)
+            for (method, variant), group in env_rows.groupby(["method", "variant"]):
+                values = group[key].dropna().to_numpy(dtype=float) * spec.scale  # [S]
+                if values.size == 0:
+                    continue
+                mean, se = mean_and_se(values)
+                records.append(
+                    (method, variant, method_label(method, variant), env, group["suite"].iloc[0],
+                     split, spec.metric, values.size, mean, se)
+                )  # fmt: skip
+    return pd.DataFrame(records, columns=list(SUMMARY_COLUMNS))
+
+
+def _mark_best(cells: list[Cell], decimals: int) -> list[Cell]:
+    """Bold every cell whose displayed value equals the column's highest (ties all marked)."""
+    shown = [None if cell.value is None else round(cell.value, decimals) for cell in cells]
+    present = [value for value in shown if value is not None]
+    if not present:
+        return cells
+    best = max(present)
+    return [Cell(cell.text, cell.value, value == best) for cell, value in zip(cells, shown, strict=True)]
+
+
+def _table1_caption(specs: dict[str, ScoreSpec], summary: pd.DataFrame) -> tuple[str, tuple[str, ...]]:
+    """Caption naming the scores, and a note on seed counts where a cell has an unusual one."""
+    return_envs = [env_label(env) for env, spec in specs.items() if spec == AVERAGE_RETURN]
+    scores = [SUCCESS_PERCENT.unit] if len(return_envs) < len(specs) else []
+    scores += [f"{AVERAGE_RETURN.unit} on {', '.join(return_envs)}"] if return_envs else []
+    caption = (
+        f"Table 1: Final {' and '.join(scores)}: mean ± standard error over seeds; "
+        f"best mean per column in bold; {MISSING}: no finished run."
+    )
+    if summary.empty:
+        return caption, ()
+    typical = Counter(summary["n_seeds"]).most_common(1)[0][0]
+    odd = []
+    for (label, env), cell in summary.groupby(["label", "env"], sort=False):
+        counts = "/".join(str(n) for n in cell["n_seeds"].unique())
+        if counts != str(typical):
+            odd.append(f"{label} on {env_label(env)}: {counts}")
+    return caption, (f"Seeds per cell: {typical}" + (f", except {'; '.join(odd)}" if odd else "") + ".",)
+
+
+def build_table1(
+    frame: pd.DataFrame,
+    envs: Sequence[str] | None = None,
+    method_order: Sequence[str] = PAPER_METHOD_ORDER,
+    decimals: int = 2,
+) -> Table:
+    """Table 1: rows = (method, variant) in ``method_order`` (unknown methods appended,
+    variants after their method's default), a Train and a Test column per env (paper order
+    unless ``envs`` is given), cells ``"mean ± SE"`` with ``decimals`` decimals."""
+    envs = _select_envs(frame, envs)
+    frame = frame[frame["env"].isin(envs)]
+    specs = env_scores(frame, envs)
+    summary = summarise_final(frame, envs).set_index(["method", "variant", "env", "split"])
+    row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
+    columns = [[] for _ in range(len(envs) * len(SPLITS))]  # one list of cells per column
+    for method, variant in row_keys:
+        for i, (env, split) in enumerate((env, split) for env in envs for split in SPLITS):
+            key = (method, variant, env, split)
+            if key in summary.index:
+                mean, se = summary.loc[key, "mean"], summary.loc[key, "se"]
+                columns[i].append(Cell(f"{mean:.{decimals}f} ± {se:.{decimals}f}", float(mean)))
+            else:
+                columns[i].append(Cell(MISSING))
+    columns = [_mark_best(column, decimals) for column in columns]
+    rows = tuple(
+        Row(method_label(method, variant), tuple(column[r] for column in columns))
+        for r, (method, variant) in enumerate(row_keys)
+    )
+    caption, notes = _table1_caption(specs, summary)
+    return Table(
+        caption=caption,
+        row_header="Method",
+        groups=tuple(env_label(env) for env in envs),
+        subcolumns=SUBCOLUMNS,
+        rows=rows,
+        notes=notes,
+    )
+
+
+def _interval_text(point: float, low: float, high: float, decimals: int) -> str:
+    return f"{point:.{decimals}f} [{low:.{decimals}f}, {high:.{decimals}f}]"
+
+
+def build_aggregate(
+    frame: pd.DataFrame,
+    envs: Sequence[str] | None = None,
+    method_order: Sequence[str] = PAPER_METHOD_ORDER,
+    reference: tuple[str, str] = ("metacard", DEFAULT_VARIANT),
+    reps: int = 2000,
+    alpha: float = 0.05,
+    seed: int = 0,
+    decimals: int = 2,
+) -> Table:
+    """Aggregate over envs: per (method, variant), the IQM over its [seeds, envs] score
+    matrix with a stratified-bootstrap (1 - alpha) CI, and the probability that
+    ``reference`` improves on it, with its CI, for Train and Test.
+
+    All envs must share one score; returns of several envs are refused (not comparable
+    without normalisation). A row whose score matrix is incomplete shows ``MISSING`` with
+    a note saying why. Without ``reference`` runs the probability columns are left out.
+    """
+    envs = _select_envs(frame, envs)
+    frame = frame[frame["env"].isin(envs)]
+    specs = set(env_scores(frame, envs).values())
+    if len(specs) != 1:
+        raise ReportInputError(f"envs {envs} are scored differently; aggregate one suite at a time")
+    (spec,) = specs
+    if spec.metric == "return" and len(envs) > 1:
+        raise ReportInputError(f"returns of {envs} are not comparable across envs; aggregate one env at a time")
+    require_unique_cells(frame)
+    row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
+    with_reference = reference in row_keys
+    notes = []
+    matrices: dict[tuple[str, str, str], np.ndarray] = {}  # (method, variant, split) -> [S, T]
+    for method, variant in row_keys:
+        failed = {}  # split -> why its score matrix is incomplete
+        for split in SPLITS:
+            try:
+                matrix = score_matrix(frame, method, envs, metric_key(split, spec.metric), variant)
+                matrices[(method, variant, split)] = matrix * spec.scale
+            except ReportInputError as error:
+                failed[split] = str(error)
+        label = method_label(method, variant)
+        generic = {message.replace(f"eval/{split}/", "eval/{train,test}/") for split, message in failed.items()}
+        if len(failed) == len(SPLITS) and len(generic) == 1:
+            notes.append(f"{label}: {generic.pop()}")  # both splits lack the same cells: one note
+        else:
+            notes.extend(f"{label} ({split}): {message}" for split, message in failed.items())
+    iqm_columns = []
+    for split in SPLITS:
+        column = []
+        for method, variant in row_keys:
+            matrix = matrices.get((method, variant, split))
+            if matrix is None:
+                column.append(Cell(MISSING))
+                continue
+            point = iqm(matrix)
+            low, high = stratified_bootstrap_ci(matrix, iqm, reps, alpha, seed)
+            column.append(Cell(_interval_text(point, low, high, decimals), point))
+        iqm_columns.append(_mark_best(column, decimals))
+    poi_columns = []
+    for split in SPLITS if with_reference else ():
+        x = matrices.get((*reference, split))
+        column = []
+        for method, variant in row_keys:
+            y = matrices.get((method, variant, split))
+            if x is None or y is None or (method, variant) == reference:
+                column.append(Cell(MISSING))
+                continue
+            low, high = probability_of_improvement_ci(x, y, reps, alpha, seed)
+            column.append(Cell(_interval_text(probability_of_improvement(x, y), low, high, decimals)))
+        poi_columns.append(column)
+    columns = iqm_columns + poi_columns
+    rows = tuple(
+        Row(method_label(method, variant), tuple(column[r] for column in columns))
+        for r, (method, variant) in enumerate(row_keys)
+    )
+    groups = [f"IQM {spec.unit}"]
+    if with_reference:
+        groups.append(f"P({method_label(*reference)} > row)")
+    confidence = f"{100 * (1 - alpha):g}%"
+    caption = (
+        f"Aggregate over {', '.join(env_label(env) for env in envs)}: interquartile mean over seeds × envs "
+        f"and probability of improvement (rliable), each with a {confidence} stratified-bootstrap "
+        f"percentile CI ({reps} resamples, seed {seed}); best IQM per column in bold."
+    )
+    return Table(
+        caption=caption,
+        row_header="Method",
+        groups=tuple(groups),
+        subcolumns=SUBCOLUMNS,
+        rows=rows,
+        notes=tuple(notes),
+    )

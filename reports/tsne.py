@@ -1,0 +1,127 @@
+"""t-SNE of latent contexts coloured by task (Fig. 6), with numbers beside the picture.
+
+``latents.npz`` (written by the harness) holds ``z`` [K, Z] posterior means after
+adaptation, ``task_index`` [K] int and ``split`` [K] str ("train"/"test"). Separation is
+scored on the latent space itself, not on the 2-D embedding (t-SNE distorts distances):
+the silhouette of task clusters, and the cross-validated accuracy of a linear probe
+predicting task identity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+from numpy.typing import ArrayLike
+from sklearn.linear_model import LogisticRegression
+from sklearn.manifold import TSNE
+from sklearn.metrics import silhouette_score
+from sklearn.model_selection import StratifiedKFold, cross_val_score
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+
+from reports.errors import ReportInputError
+
+
+@dataclass(frozen=True)
+class Latents:
+    """Posterior means of one run."""
+
+    z: np.ndarray  # [K, Z]
+    task_index: np.ndarray  # [K] int
+    split: np.ndarray  # [K] str
+
+    @classmethod
+    def from_npz(cls, path: Path) -> Latents:
+        """Read and check a ``latents.npz`` file (no pickled objects)."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                z, task_index, split = data["z"], data["task_index"], data["split"]
+                latents = cls(np.asarray(z, float), np.asarray(task_index, int), split.astype(str))
+        except (KeyError, ValueError, OSError) as error:
+            raise ReportInputError(f"{path}: not a latents.npz with z, task_index, split ({error})") from error
+        k = latents.z.shape[0]
+        if latents.z.ndim != 2 or latents.task_index.shape != (k,) or latents.split.shape != (k,):
+            raise ReportInputError(
+                f"{path}: shapes z {latents.z.shape}, task_index {latents.task_index.shape}, "
+                f"split {latents.split.shape} do not match [K, Z], [K], [K]"
+            )
+        return latents
+
+    def select(self, split: str | None) -> Latents:
+        """The latents of one split ("train"/"test"), or all of them for None."""
+        if split is None:
+            return self
+        keep = self.split == split
+        return Latents(self.z[keep], self.task_index[keep], self.split[keep])
+
+
+def embed(latents: ArrayLike, seed: int = 0) -> np.ndarray:
+    """2-D t-SNE embedding [K, 2] of latents [K, Z] (K >= 2), perplexity min(30, (K-1)/3),
+    PCA initialisation, ``random_state=seed``: the same input and seed give the same map."""
+    points = np.asarray(latents, dtype=float)
+    if points.ndim != 2 or points.shape[0] < 2:
+        raise ReportInputError(f"t-SNE needs latents [K >= 2, Z], got shape {points.shape}")
+    perplexity = min(30.0, (points.shape[0] - 1) / 3)
+    return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(points)
+
+
+def separation_scores(latents: ArrayLike, labels: ArrayLike, seed: int = 0) -> dict[str, float]:
+    """How well latents [K, Z] separate the tasks given by labels [K].
+
+    - ``silhouette``: mean silhouette coefficient (Euclidean) in the latent space, in [-1, 1].
+    - ``probe_accuracy``: accuracy of a standardised logistic-regression probe predicting the
+      label, stratified k-fold cross-validated (k = min(5, smallest class size), folds
+      shuffled with ``seed``); chance is about 1 / number of tasks.
+
+    Needs at least 2 tasks and 2 latents per task.
+    """
+    points = np.asarray(latents, dtype=float)
+    targets = np.asarray(labels)
+    _, counts = np.unique(targets, return_counts=True)
+    if counts.size < 2 or counts.min() < 2:
+        raise ReportInputError(f"separation scores need >= 2 tasks with >= 2 latents each, got counts {counts}")
+    folds = StratifiedKFold(n_splits=min(5, int(counts.min())), shuffle=True, random_state=seed)
+    probe = make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000))
+    return {
+        "silhouette": float(silhouette_score(points, targets)),
+        "probe_accuracy": float(cross_val_score(probe, points, targets, cv=folds).mean()),
+    }
+
+
+@dataclass(frozen=True)
+class TsnePanel:
+    """One method's picture."""
+
+    title: str
+    points: np.ndarray  # [K, 2] from ``embed``
+    labels: np.ndarray  # [K] task identity
+    scores: dict[str, float]  # from ``separation_scores``
+
+
+def plot_tsne(panels: Sequence[TsnePanel], title: str = "t-SNE of latent contexts") -> Figure:
+    """One panel per method, one colour per task (the same task, the same colour in every
+    panel), the separation scores under each panel's title."""
+    if not panels:
+        raise ReportInputError("no t-SNE panels to draw")
+    tasks = np.unique(np.concatenate([panel.labels for panel in panels]))
+    palette = colormaps["tab10" if tasks.size <= 10 else "tab20"]
+    colours = {task: palette(i % palette.N) for i, task in enumerate(tasks)}
+    figure = Figure(figsize=(3.4 * len(panels), 3.9), layout="constrained")
+    for axes, panel in zip(figure.subplots(1, len(panels), squeeze=False)[0], panels, strict=True):
+        for task in np.unique(panel.labels):
+            mask = panel.labels == task
+            axes.scatter(*panel.points[mask].T, s=12, color=colours[task], label=str(task))
+        axes.set_title(
+            f"{panel.title}\nsilhouette {panel.scores['silhouette']:.2f}, "
+            f"probe acc. {panel.scores['probe_accuracy']:.2f}",
+            fontsize=10,
+        )
+        axes.set_xticks([])
+        axes.set_yticks([])
+    figure.suptitle(title)
+    return figure

@@ -1,0 +1,104 @@
+"""reports.tsne: one 2-D point per latent, separation scores that tell clusters from noise,
+and Fig. 6 drawn from ``latents.npz`` artifacts in a real MLflow store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow import MlflowClient
+
+from reports.errors import ReportInputError
+from reports.pipeline import render_tsne
+from reports.tsne import Latents, TsnePanel, embed, plot_tsne, separation_scores
+
+N_TASKS, PER_TASK, Z_DIM = 4, 12, 6
+
+
+def _clusters(seed: int, spread: float) -> tuple[np.ndarray, np.ndarray]:
+    """Latents [N_TASKS * PER_TASK, Z_DIM] around one far-apart centre per task, and labels."""
+    rng = np.random.default_rng(seed)
+    labels = np.repeat(np.arange(N_TASKS), PER_TASK)  # [K]
+    centres = 10.0 * np.eye(N_TASKS, Z_DIM)  # [N_TASKS, Z]
+    return centres[labels] + spread * rng.standard_normal((labels.size, Z_DIM)), labels
+
+
+def test_embed_gives_one_point_per_latent_reproducibly() -> None:
+    latents, _ = _clusters(0, 0.5)
+    points = embed(latents, seed=0)
+    assert points.shape == (latents.shape[0], 2)
+    np.testing.assert_array_equal(points, embed(latents, seed=0))
+    with pytest.raises(ReportInputError, match="K >= 2"):
+        embed(latents[:1])
+
+
+def test_separation_scores_near_one_for_separated_clusters() -> None:
+    latents, labels = _clusters(1, 0.3)
+    scores = separation_scores(latents, labels)
+    assert scores["silhouette"] > 0.9
+    assert scores["probe_accuracy"] == pytest.approx(1.0)
+
+
+def test_separation_scores_low_for_random_labels() -> None:
+    rng = np.random.default_rng(2)
+    latents = rng.standard_normal((N_TASKS * PER_TASK, Z_DIM))
+    labels = rng.permutation(np.repeat(np.arange(N_TASKS), PER_TASK))
+    scores = separation_scores(latents, labels)
+    assert scores["silhouette"] < 0.1
+    assert scores["probe_accuracy"] < 0.5  # chance is 0.25
+
+
+def test_separation_scores_need_two_tasks_with_two_latents() -> None:
+    with pytest.raises(ReportInputError, match=">= 2 tasks"):
+        separation_scores(np.zeros((3, 2)), [0, 0, 1])
+
+
+def test_plot_tsne_one_panel_per_method_with_scores_in_the_title() -> None:
+    latents, labels = _clusters(3, 0.3)
+    scores = {"silhouette": 0.5, "probe_accuracy": 0.75}
+    panels = [TsnePanel(name, embed(latents), labels, scores) for name in ("PEARL", "MetaCARD")]
+    figure = plot_tsne(panels)
+    assert [axes.get_title().splitlines() for axes in figure.axes] == [
+        [name, "silhouette 0.50, probe acc. 0.75"] for name in ("PEARL", "MetaCARD")
+    ]
+    colours = [tuple(collection.get_facecolor()[0]) for collection in figure.axes[0].collections]
+    assert len(colours) == N_TASKS and len(set(colours)) == N_TASKS  # one colour per task
+
+
+def _save_latents(path: Path, spread: float) -> Path:
+    z, task_index = _clusters(4, spread)
+    split = np.where(np.arange(z.shape[0]) % 2 == 0, "test", "train")  # every task in both splits
+    np.savez(path, z=z, task_index=task_index, split=split)
+    return path
+
+
+def test_render_tsne_reads_latents_artifacts(mlflow_uri: str, tmp_path: Path) -> None:
+    uri = mlflow_uri  # a fresh store from tests/conftest.py
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("tsne", artifact_location=str(tmp_path / "artifacts"))
+    for method, spread in (("metacard", 0.3), ("pearl", 8.0), ("sfc", None)):
+        tags = {"method": method, "variant": "default", "env": "faucet-close", "suite": "metaworld-ml1",
+                "seed": "0", "budget": "small"}  # fmt: skip
+        run_id = client.create_run(experiment_id, tags=tags).info.run_id
+        if spread is not None:
+            client.log_artifact(run_id, str(_save_latents(tmp_path / "latents.npz", spread)))
+        client.set_terminated(run_id, "FINISHED")
+    written = render_tsne(uri, tmp_path / "out", "faucet-close", ["tsne"])
+    assert written["tsne_faucet-close.png"].read_bytes().startswith(b"\x89PNG")
+    lines = written["tsne_faucet-close.md"].read_text(encoding="utf-8").splitlines()
+    pearl, metacard = (next(line for line in lines if line.startswith(f"| {name} ")) for name in ("PEARL", "MetaCARD"))
+    assert metacard.split(" | ")[1:3] == ["24", "4"]  # test latents, tasks
+    assert float(metacard.split(" | ")[3]) > float(pearl.split(" | ")[3])  # tighter clusters separate better
+    assert any(line.startswith("- skipped SFC: run ") and "no latents.npz" in line for line in lines)
+    with pytest.raises(ReportInputError, match="no latents.npz to draw"):
+        render_tsne(uri, tmp_path / "out", "faucet-close", ["tsne"], methods=["sfc"])
+
+
+def test_latents_file_must_hold_the_three_arrays(tmp_path: Path) -> None:
+    np.savez(tmp_path / "bad.npz", z=np.zeros((3, 2)))
+    with pytest.raises(ReportInputError, match="not a latents.npz"):
+        Latents.from_npz(tmp_path / "bad.npz")
+    np.savez(tmp_path / "short.npz", z=np.zeros((3, 2)), task_index=np.zeros(2, int), split=np.array(["test"] * 3))
+    with pytest.raises(ReportInputError, match="do not match"):
+        Latents.from_npz(tmp_path / "short.npz")

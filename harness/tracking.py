@@ -48,6 +48,14 @@ def check_reachable(uri: str, timeout_s: float = 5.0) -> None:
         raise TrackingError(f"unsupported tracking URI {uri!r}; use sqlite:///path/mlflow.db or http://host:port")
 
 
+def _artifact_location(uri: str, experiment: str) -> str | None:
+    """Keep a SQLite store's artifacts beside it (MLflow's default is ./mlruns of whatever the cwd is)."""
+    if not uri.startswith("sqlite:///"):
+        return None  # a tracking server chooses its own artifact store
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in experiment)
+    return (Path(uri.removeprefix("sqlite:///")).parent / "mlartifacts" / safe).as_uri()
+
+
 def git_sha() -> str:
     try:
         out = subprocess.run(
@@ -67,7 +75,8 @@ class Tracker:
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
         exp = self.client.get_experiment_by_name(experiment)
-        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(experiment)
+        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(
+            experiment, artifact_location=_artifact_location(uri, experiment))
         self.run_id: str | None = None
         self._logged_until = -1
 

@@ -32,6 +32,30 @@ def smoke(session: nox.Session) -> None:
 
 
 @nox.session
+def paper_table(session: nox.Session) -> None:
+    """Table 1 and Figs. 2-5: every method x ML1 tasks x seeds 0 1 2 (reused when finished); docs/studies.md."""
+    session.run(PY, "-m", "harness.cli", "study", "paper_table", *session.posargs)
+
+
+@nox.session
+def ablation(session: nox.Session) -> None:
+    """Fig. 7: MetaCARD with and without L_CARD on the ML1 tasks."""
+    session.run(PY, "-m", "harness.cli", "study", "ablation", *session.posargs)
+
+
+@nox.session
+def tsne(session: nox.Session) -> None:
+    """Fig. 6: t-SNE of latent contexts on faucet-close, with separation scores."""
+    session.run(PY, "-m", "harness.cli", "study", "tsne", *session.posargs)
+
+
+@nox.session
+def tune(session: nox.Session) -> None:
+    """Optuna search of MetaCARD's λ, α, β (docs/tuning.md), e.g. ``nox -s tune -- --env door-close --trials 20``."""
+    session.run(PY, "-m", "harness.cli", "tune", *session.posargs)
+
+
+@nox.session
 def bench(session: nox.Session) -> None:
     """Speed figures for this machine: raw env steps/s, collector steps/s, gradient steps/s."""
     session.run(PY, "bench/env_speed.py")

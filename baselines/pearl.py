@@ -3,7 +3,8 @@
 Reference: katerakelly/oyster@44e20fd, `rlkit/torch/sac/sac.py::_take_step` and
 `rlkit/torch/sac/agent.py` (see ../shared/reference/algorithms.md §1–2, docs/methods/pearl.md).
 SAC v1 as in oyster: twin Q, a state-value network V with a Polyak target, α = 1 with
-reward scaling. The encoder learns from the Q (Bellman) loss and the KL term only.
+reward scaling; ``sac.learn_temperature`` swaps in SAC v2's tuned α (a documented deviation).
+The encoder learns from the Q (Bellman) loss and the KL term only.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
 from metacard.core.nets import MLP, EnsembleMLP, TanhGaussianPolicy
-from metacard.core.sac import bellman_target, policy_loss, repeat_per_task, soft_update
+from metacard.core.sac import Temperature, bellman_target, policy_loss, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
 
 
@@ -41,8 +42,9 @@ class PEARLCriticLosses:
 
 @dataclass(frozen=True)
 class PEARLActorLosses:
-    v: Tensor  # mean((V(s, z̄) − [min_j Q_j(s, ã, z̄) − log π(ã|s, z̄)])²)
-    policy: Tensor  # mean(log π(ã|s, z̄) − min_j Q_j(s, ã, z̄)) + rlkit regularisers
+    v: Tensor  # mean((V(s, z̄) − [min_j Q_j(s, ã, z̄) − α log π(ã|s, z̄)])²)
+    policy: Tensor  # mean(α log π(ã|s, z̄) − min_j Q_j(s, ã, z̄)) + rlkit regularisers
+    temperature: Tensor  # SAC v2 temperature loss (0 with oyster's fixed α = 1)
     log_pi_mean: Tensor
 
 
@@ -61,11 +63,16 @@ class PEARLAgent(SetEncoderAgent):
         self.qf = EnsembleMLP(2, obs_dim + act_dim + z, h, 1)
         self.vf = MLP(obs_dim + z, h, 1)
         self.target_vf = copy.deepcopy(self.vf).requires_grad_(False)
+        sac = cfg.sac
+        target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
+        self.temperature = Temperature(sac.init_temperature, sac.learn_temperature, target_entropy)
         lr = cfg.net.lr
         self.optimizers = {
             name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr)
             for name in ("encoder", "policy", "qf", "vf")
         }
+        if sac.learn_temperature:
+            self.optimizers["temperature"] = torch.optim.Adam(self.temperature.parameters(), lr=sac.temperature_lr)
 
     def critic_losses(self, batch: TrainBatch) -> tuple[PEARLCriticLosses, Tensor]:
         """Q and KL losses, and z per RL transition [T*B, Z] (reparameterised, not detached)."""
@@ -91,9 +98,10 @@ class PEARLAgent(SetEncoderAgent):
         obs_z = torch.cat([obs, z_bar], -1)
         pi = self.policy(obs_z, generator=self.generator)
         q_new = self.qf(torch.cat([obs, pi.action, z_bar], -1)).min(dim=0).values  # [T*B, 1]
-        v_loss = (self.vf(obs_z) - (q_new - pi.log_prob).detach()).pow(2).mean()
-        pol = policy_loss(pi, q_new, 1.0, sac.policy_mean_reg, sac.policy_std_reg)
-        return PEARLActorLosses(v_loss, pol, pi.log_prob.mean().detach())
+        alpha = self.temperature.value
+        v_loss = (self.vf(obs_z) - (q_new - alpha * pi.log_prob).detach()).pow(2).mean()
+        pol = policy_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
+        return PEARLActorLosses(v_loss, pol, self.temperature.loss(pi.log_prob), pi.log_prob.mean().detach())
 
     def update(self, batch: TrainBatch) -> dict[str, float]:
         # oyster's order: the encoder and Q step on (KL + Q loss); then V, its target and the
@@ -104,6 +112,8 @@ class PEARLAgent(SetEncoderAgent):
         self._step(("vf",), actor.v)
         soft_update(self.target_vf, self.vf, self.cfg.sac.tau)
         self._step(("policy",), actor.policy)
+        if self.temperature.learn:
+            self._step(("temperature",), actor.temperature)
         return {
             "loss/q": critic.q.item(),
             "loss/kl": critic.kl.item(),
@@ -111,6 +121,7 @@ class PEARLAgent(SetEncoderAgent):
             "loss/policy": actor.policy.item(),
             "q_mean": critic.q_mean.item(),
             "log_pi_mean": actor.log_pi_mean.item(),
+            "alpha": self.temperature.value.item(),
         }
 
     def _step(self, names: tuple[str, ...], loss: Tensor) -> None:
@@ -122,7 +133,7 @@ class PEARLAgent(SetEncoderAgent):
             self.optimizers[n].step()
 
     def state_dict(self) -> dict[str, Any]:
-        nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "qf", "vf", "target_vf")}
+        nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "qf", "vf", "target_vf", "temperature")}
         opts = {n: o.state_dict() for n, o in self.optimizers.items()}
         return {"nets": nets, "optimizers": opts, "generator": self.generator.get_state()}
 

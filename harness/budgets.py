@@ -117,7 +117,7 @@ def _paper_schedule(kind: SuiteKind, env: str) -> OffPolicySchedule:
 def sac_family_paper_overrides(kind: SuiteKind, env: str) -> dict[str, Any]:
     """oyster's per-env JSON values for the SAC-family methods (algorithms.md §1.4, §9.4)."""
     if kind == "metaworld-ml1":
-        return {"data.context_size": 512}
+        return {"data.context_size": 512, "sac.reward_scale": 10.0}
     if kind == "toy":
         return {"sac.reward_scale": 100.0, "data.context_size": 64}
     table: dict[str, dict[str, Any]] = {
@@ -128,6 +128,18 @@ def sac_family_paper_overrides(kind: SuiteKind, env: str) -> dict[str, Any]:
 
 
 def sac_family_small_overrides(kind: SuiteKind) -> dict[str, Any]:
-    """Reward scale per suite at the non-paper budgets: oyster's 100 for the point robot makes
-    |Q| ~ 1e3–1e4, which takes far more gradient steps than a small budget has; 10 learns faster."""
-    return {"sac.reward_scale": 10.0} if kind == "toy" else {}
+    """Reward scale (and temperature) per suite at the non-paper budgets.
+
+    Toy: oyster's 100 for the point robot makes |Q| ~ 1e3–1e4, which takes far more gradient
+    steps than a small budget has; 10 learns faster. ML1: with oyster's fixed α_SAC = 1 the dense
+    v2 rewards of a starting policy (~0.05 per step on door-close, ×10 with garage's Meta-World
+    reward scale) are swamped by the entropy bonus, and PEARL's policy stays at the uniform
+    maximum-entropy distribution (measured: log π ≡ −2.77 = −4 log 2 for 60k steps). The small
+    budget therefore tunes α_SAC (SAC v2) for every SAC-family method; the paper budget keeps
+    each method's own default.
+    """
+    if kind == "toy":
+        return {"sac.reward_scale": 10.0}
+    if kind == "metaworld-ml1":
+        return {"sac.reward_scale": 10.0, "sac.learn_temperature": True}
+    return {}

@@ -80,3 +80,20 @@ def test_bellman_target_uses_reward_scale_and_stops_at_terminals(agent) -> None:
 
     y = bellman_target(torch.tensor([[1.0], [1.0]]), torch.tensor([[0.0], [1.0]]), torch.tensor([[10.0], [10.0]]), 5.0, 0.9)
     assert y.flatten().tolist() == pytest.approx([5.0 + 9.0, 5.0])
+
+
+def test_learned_temperature_trains_only_log_alpha_and_scales_the_entropy_terms() -> None:
+    cfg = resolve("pearl", "point-robot", budget="smoke",
+                  overrides={"algo.sac.learn_temperature": True, "algo.sac.init_temperature": 0.5})
+    agent = get_method("pearl").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
+    batch = _train_batch(agent)
+    _, z = agent.critic_losses(batch)
+    actor = agent.actor_losses(batch.rl.flat().obs, z.detach())
+    agent.temperature.log_alpha.grad = None
+    assert _reached(agent, actor.temperature) == set()
+    actor.temperature.backward()
+    assert agent.temperature.log_alpha.grad is not None
+    before = agent.temperature.value.item()
+    assert before == pytest.approx(0.5)
+    stats = agent.update(batch)
+    assert stats["alpha"] != pytest.approx(before)

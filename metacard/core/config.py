@@ -66,9 +66,18 @@ class SACConfig:
     """Multiplies rewards in the Bellman target; with α = 1 it sets the effective temperature (PEARL)."""
     policy_mean_reg: float = 1e-3
     policy_std_reg: float = 1e-3
+    learn_temperature: bool = False
+    """SAC v2 automatic entropy tuning of the actor's temperature α_SAC (PEARL/oyster: off, α_SAC = 1)."""
+    init_temperature: float = 1.0
+    """Initial (or, without tuning, fixed) α_SAC."""
+    target_entropy: float | None = None
+    """Entropy target of the temperature loss in nats; None means −|A| (Haarnoja et al. 2018b)."""
+    temperature_lr: float = 3e-4
 
     def __post_init__(self) -> None:
         check(0 <= self.discount < 1, f"sac.discount must be in [0, 1), got {self.discount}")
+        check(self.init_temperature > 0, f"sac.init_temperature must be > 0, got {self.init_temperature}")
+        check(0 < self.temperature_lr < 1, f"sac.temperature_lr must be in (0, 1), got {self.temperature_lr}")
         check(0 < self.tau <= 1, f"sac.tau must be in (0, 1], got {self.tau}")
         check(self.reward_scale > 0, f"sac.reward_scale must be > 0, got {self.reward_scale}")
 

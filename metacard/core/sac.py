@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -36,3 +38,22 @@ def temperature_loss(log_alpha: Tensor, log_prob: Tensor, target_entropy: float)
 def repeat_per_task(z: Tensor, batch_size: int) -> Tensor:
     """One z per task [T, Z] -> one per RL transition [T*B, Z] (task-major, matching ``flat()``)."""
     return z.repeat_interleave(batch_size, dim=0)
+
+
+class Temperature(nn.Module):
+    """α_SAC = exp(log α): fixed, or tuned towards an entropy target (SAC v2) when ``learn`` is set."""
+
+    def __init__(self, init: float, learn: bool, target_entropy: float) -> None:
+        super().__init__()
+        self.learn = learn
+        self.target_entropy = target_entropy
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(init)), requires_grad=learn)
+
+    @property
+    def value(self) -> Tensor:
+        """α_SAC without gradient, for the actor and value losses."""
+        return self.log_alpha.detach().exp()
+
+    def loss(self, log_prob: Tensor) -> Tensor:
+        """The temperature loss, or 0 when α_SAC is fixed."""
+        return temperature_loss(self.log_alpha, log_prob, self.target_entropy) if self.learn else torch.zeros(())

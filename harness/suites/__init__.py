@@ -31,7 +31,7 @@ MUJOCO_ENVS = (
     "half-cheetah-dir-mass",
     "half-cheetah-dir-damp",
 )
-TOY_ENVS = ("point-robot", "point-robot-wind")
+TOY_ENVS = ("point-robot", "point-robot-wind", "two-armed-bandit")
 ALL_ENVS = ML1_ENVS + MUJOCO_ENVS + TOY_ENVS
 
 _DYNAMICS = ("half-cheetah-mass", "walker-rand-params", "point-robot-wind")
@@ -82,6 +82,10 @@ def _builder(name: str) -> Callable[[str, int, SuiteOptions], TaskSuite]:
         from harness.suites.mujoco import MujocoSuite
 
         return MujocoSuite
+    if name == "two-armed-bandit":
+        from harness.suites.bandit import TwoArmedBanditSuite
+
+        return TwoArmedBanditSuite
     from harness.suites.toy import PointRobotSuite
 
     return PointRobotSuite

@@ -7,6 +7,7 @@ methods never touch environments, trackers or files.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -96,3 +97,59 @@ class MetaAgent(Protocol):
         """Networks, optimisers and generator states: enough to resume bit-identically."""
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+# ---- on-policy (recurrent PPO) agents: RL², variBAD ------------------------------------------
+
+NO_REPLAY = DataSpec(meta_batch=0, batch_size=0, context_size=0)
+"""``data_spec`` of on-policy agents: they draw nothing from replay buffers (they learn from the
+trials just collected, handed over whole as a `TrialBatch`)."""
+
+
+@dataclass(frozen=True)
+class TrialBatch:
+    """The trials of one on-policy iteration, one per task slot, zero-padded to the longest.
+
+    A trial is ``episodes_per_trial`` consecutive episodes on one task with the agent's
+    recurrent state carried across them. Per-step scalars are [E, L]; vectors are [E, L, *]
+    (E trials, L = longest trial length in steps).
+    """
+
+    obs: Tensor  # [E, L, O] s_t
+    act: Tensor  # [E, L, A] the action the env executed, in [-1, 1]
+    raw_act: Tensor  # [E, L, A] the policy's Gaussian sample u_t before clipping (act = clip(u_t))
+    rew: Tensor  # [E, L] raw env reward r_t
+    next_obs: Tensor  # [E, L, O] s_{t+1} (the true last observation at an episode end, not the reset one)
+    terminated: Tensor  # [E, L] 1.0 where next_obs is a true MDP terminal state
+    episode_end: Tensor  # [E, L] 1.0 at the last step of every episode (terminated or truncated)
+    mask: Tensor  # [E, L] 1.0 on real steps, 0.0 on the padding after a trial's end
+
+    @property
+    def num_trials(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        """Real env steps in the batch."""
+        return int(self.mask.sum().item())
+
+    def select(self, index: Tensor) -> TrialBatch:
+        """The trials ``index`` [n] (long tensor), same layout."""
+        return TrialBatch(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+
+@runtime_checkable
+class OnPolicyAgent(MetaAgent, Protocol):
+    """A recurrent agent trained by PPO on whole trials (`harness.onpolicy.OnPolicyTrainer`).
+
+    Acting follows `MetaAgent`, with recurrent semantics: the belief is the recurrent state,
+    zeroed only at ``reset`` (a new task, i.e. a new trial) and carried across episodes;
+    ``end_episode`` marks the episode boundary and keeps the state whatever ``infer`` says.
+    ``update(TrainBatch)`` does not apply (there is no replay); ``learn`` replaces it.
+    """
+
+    def raw_actions(self) -> list[np.ndarray]:
+        """Per slot, the Gaussian samples u [n_s, A] behind the actions of the n_s steps observed since ``reset``."""
+
+    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, float]:
+        """PPO (and, for variBAD, VAE) updates on freshly collected trials; named scalar statistics."""

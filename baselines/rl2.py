@@ -1,0 +1,258 @@
+"""RL² (Duan et al. 2016; Wang et al. 2016): a recurrent policy trained by PPO on whole trials.
+
+References (../shared/reference/algorithms.md §4, docs/methods/rl2.md): the GRU reads
+(s_t, a_{t−1}, r_{t−1}, d_t) with d_t = 1 on the first step of the 2nd, 3rd, ... episode of a
+trial; the hidden state is zeroed only when the task changes (``reset``) and carried across the
+episodes of a trial; the trial is one long episode for GAE (garage ``RL2``). Networks follow the
+RL² configs of variBAD's repository: separate ReLU embeddings of state (32), action (16) and
+reward (16), a 128-unit GRU, and the RL loss backpropagated through the GRU (end to end).
+
+The policy is a diagonal Gaussian with a state-independent log-std; the env receives
+clip(u, −1, 1) and PPO's ratios use the density of the unclipped sample u.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from baselines.ppo import (
+    DiagGaussianHead,
+    PPOConfig,
+    RawActionRecorder,
+    RunningMeanStd,
+    gaussian_entropy,
+    gaussian_log_prob,
+    gru_step,
+    init_gru,
+    ppo_update,
+    prepare_trials,
+    previous_step,
+    sample_action,
+    tanh_mlp,
+)
+from metacard.core.config import check
+from metacard.core.method import MethodSpec
+from metacard.core.protocols import NO_REPLAY, TrialBatch
+from metacard.core.types import TrainBatch, TransitionBatch
+
+
+@dataclass(frozen=True)
+class RL2Config:
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """variBAD-repo RL², cheetah-dir: lr 7e-4, clip 0.1, γ 0.97, λ 0.9, entropy 0.01, grad clip 0.5."""
+    hidden_size: int = 128
+    """GRU width; the hidden state is the agent's belief (``latent_dim``)."""
+    state_embed: int = 32
+    """ReLU embedding of (normalised s_t, d_t)."""
+    action_embed: int = 16
+    """ReLU embedding of a_{t−1}."""
+    reward_embed: int = 16
+    """ReLU embedding of r_{t−1} (raw reward)."""
+    head_hidden: tuple[int, ...] = (128,)
+    """tanh layers of the actor and of the critic on top of the GRU output (variBAD-repo RL²: [128])."""
+    init_std: float = 1.0
+    """Initial policy std (variBAD: 1.0)."""
+    normalize_obs: bool = True
+    """Standardise s_t with running statistics before the embedding (variBAD norm_state_for_policy)."""
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_size", "state_embed", "action_embed", "reward_embed"):
+            check(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        check(all(h >= 1 for h in self.head_hidden), f"head_hidden must be positive widths, got {self.head_hidden}")
+        check(self.init_std > 0, f"init_std must be > 0, got {self.init_std}")
+
+
+class RL2Net(nn.Module):
+    """GRU over embedded (s_t ⊕ d_t, a_{t−1}, r_{t−1}); actor and critic heads on its output h_t."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: RL2Config) -> None:
+        super().__init__()
+        self.state_embed = nn.Linear(obs_dim + 1, cfg.state_embed)
+        self.action_embed = nn.Linear(act_dim, cfg.action_embed)
+        self.reward_embed = nn.Linear(1, cfg.reward_embed)
+        self.gru = init_gru(
+            nn.GRU(cfg.state_embed + cfg.action_embed + cfg.reward_embed, cfg.hidden_size, batch_first=True)
+        )
+        self.actor = tanh_mlp(cfg.hidden_size, cfg.head_hidden)
+        self.pi = DiagGaussianHead(cfg.head_hidden[-1], act_dim, cfg.init_std)
+        self.critic = tanh_mlp(cfg.hidden_size, cfg.head_hidden, 1)
+
+    def inputs(self, obs: Tensor, new_episode: Tensor, prev_act: Tensor, prev_rew: Tensor) -> Tensor:
+        """[*, O], [*, 1], [*, A], [*, 1] -> GRU input [*, I]."""
+        return torch.cat(
+            [
+                F.relu(self.state_embed(torch.cat([obs, new_episode], -1))),
+                F.relu(self.action_embed(prev_act)),
+                F.relu(self.reward_embed(prev_rew)),
+            ],
+            -1,
+        )
+
+    def step(self, x: Tensor, h: Tensor) -> Tensor:
+        """One GRU step for E slots: [E, I], [E, H] -> [E, H]."""
+        return gru_step(self.gru, x, h)
+
+    def unroll(self, x: Tensor, h0: Tensor | None = None) -> Tensor:
+        """The GRU over whole sequences from h0 (zeros by default): [n, T, I] -> h_1..h_T [n, T, H]."""
+        return self.gru(x, None if h0 is None else h0.unsqueeze(0))[0]
+
+    def heads(self, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """h [*, H] -> (mean [*, A], log_std [*, A], value [*])."""
+        mean, log_std = self.pi(self.actor(h))
+        return mean, log_std, self.critic(h).squeeze(-1)
+
+
+class RL2Agent:
+    """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the GRU state [E, hidden_size]."""
+
+    def __init__(self, cfg: RL2Config, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.latent_dim = cfg.hidden_size
+        self.data_spec = NO_REPLAY
+        self.generator = generator
+        """Training stream (minibatch shuffling); acting draws come from ``reset``'s generator."""
+        self.net = RL2Net(obs_dim, act_dim, cfg)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps)
+        self.obs_rms = RunningMeanStd(obs_dim)
+        self.ret_rms = RunningMeanStd(1)
+        self.recorder = RawActionRecorder()
+        self.reset(1, torch.Generator().manual_seed(0))
+
+    # ---- acting -------------------------------------------------------------------------------
+    def _norm_obs(self, obs: Tensor) -> Tensor:
+        return self.obs_rms.normalize(obs) if self.cfg.normalize_obs else obs
+
+    def reset(self, num_envs: int, generator: torch.Generator) -> None:
+        """A new task in every slot: a new trial, so the GRU state and previous-step inputs are zeroed."""
+        self._act_rng = generator
+        self.h = torch.zeros(num_envs, self.cfg.hidden_size)
+        self.prev_act = torch.zeros(num_envs, self.act_dim)
+        self.prev_rew = torch.zeros(num_envs, 1)
+        self.new_episode = torch.zeros(num_envs, 1)
+        self._pending: tuple[Tensor, Tensor] | None = None
+        self.recorder.reset(num_envs)
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        with torch.no_grad():
+            o = self._norm_obs(torch.as_tensor(obs, dtype=torch.float32))
+            h = self.net.step(self.net.inputs(o, self.new_episode, self.prev_act, self.prev_rew), self.h)
+            mean, log_std, _ = self.net.heads(h)
+            u = sample_action(mean, log_std, deterministic, self._act_rng)
+        self._pending = (h, u)  # committed by ``observe`` for the slots that really stepped
+        return u.clamp(-1.0, 1.0).numpy()
+
+    def observe(
+        self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
+    ) -> None:
+        if self._pending is None:
+            raise RuntimeError("observe() without a preceding act()")
+        h, u = self._pending
+        self._pending = None
+        on = torch.as_tensor(np.asarray(active, bool))
+        self.h = torch.where(on[:, None], h, self.h)
+        self.prev_act[on] = torch.as_tensor(act, dtype=torch.float32)[on]
+        self.prev_rew[on] = torch.as_tensor(np.asarray(rew, np.float32).reshape(-1, 1))[on]
+        self.new_episode[on] = 0.0
+        self.recorder.record(u, active)
+
+    def end_episode(self, slots: np.ndarray, infer: bool) -> None:
+        """The trial goes on: the GRU state is kept whatever ``infer`` says; the next input carries d = 1."""
+        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64))] = 1.0
+
+    def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
+        """Replace the state of ``slots`` by the GRU state after reading ``context`` [n, N, *] as one episode."""
+        idx = torch.as_tensor(np.asarray(slots, np.int64))
+        with torch.no_grad():
+            prev_act = F.pad(context.act[:, :-1], (0, 0, 1, 0))
+            prev_rew = F.pad(context.rew[:, :-1], (0, 0, 1, 0))
+            zeros = torch.zeros_like(context.rew)
+            x = self.net.inputs(self._norm_obs(context.obs), zeros, prev_act, prev_rew)
+            self.h[idx] = self.net.unroll(x)[:, -1]
+        self.prev_act[idx] = context.act[:, -1]
+        self.prev_rew[idx] = context.rew[:, -1]
+        self.new_episode[idx] = 1.0
+
+    def belief_mean(self) -> np.ndarray:
+        return self.h.numpy().copy()
+
+    def raw_actions(self) -> list[np.ndarray]:
+        return self.recorder.per_slot()
+
+    # ---- learning -----------------------------------------------------------------------------
+    def sequence_inputs(self, trials: TrialBatch) -> Tensor:
+        """GRU inputs of whole trials [E, L, I], exactly as ``act`` built them step by step."""
+        prev_act, prev_rew, new_episode = previous_step(trials)
+        return self.net.inputs(self._norm_obs(trials.obs), new_episode, prev_act, prev_rew)
+
+    def policy_terms(self, x: Tensor, raw_act: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log π(u_t | h_t) [n, L], entropy [n, L], V(h_t) [n, L]) with gradients through the GRU."""
+        mean, log_std, value = self.net.heads(self.net.unroll(x))
+        return gaussian_log_prob(raw_act, mean, log_std), gaussian_entropy(log_std), value
+
+    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, float]:
+        with torch.no_grad():  # the behaviour policy: the parameters that collected the trials
+            old_log_prob, _, old_values = self.policy_terms(self.sequence_inputs(trials), trials.raw_act)
+        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo)
+
+        def evaluate(index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            # recompute the embeddings with the graph: PPO trains embeddings, GRU and heads end to end
+            return self.policy_terms(self.sequence_inputs(trials.select(index)), trials.raw_act[index])
+
+        stats = ppo_update(
+            evaluate,
+            list(self.net.parameters()),
+            self.optimizer,
+            data,
+            self.cfg.ppo,
+            num_epochs,
+            num_minibatches,
+            self.generator,
+        )
+        # observation statistics move only after the update, so collection and the PPO ratios saw the same ones
+        if self.cfg.normalize_obs:
+            self.obs_rms.update(trials.obs[trials.mask.bool()])
+        stats["policy_std"] = float(self.net.pi.log_std.detach().exp().mean())
+        return stats
+
+    def update(self, batch: TrainBatch) -> dict[str, float]:
+        raise TypeError("RL² learns from whole trials: use learn(TrialBatch, ...) (harness.onpolicy.OnPolicyTrainer)")
+
+    # ---- checkpointing ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "nets": {"net": self.net.state_dict()},
+            "optimizers": {"net": self.optimizer.state_dict()},
+            "normalizers": {"obs": self.obs_rms.state_dict(), "ret": self.ret_rms.state_dict()},
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["nets"]["net"])
+        self.optimizer.load_state_dict(state["optimizers"]["net"])
+        self.obs_rms.load_state_dict(state["normalizers"]["obs"])
+        self.ret_rms.load_state_dict(state["normalizers"]["ret"])
+        self.generator.set_state(state["generator"])
+
+
+RL2_BUDGETS = {
+    "smoke": {"hidden_size": 16, "state_embed": 8, "action_embed": 4, "reward_embed": 4, "head_hidden": (16,)},
+    "small": {"hidden_size": 64, "head_hidden": (64,)},
+    "paper": {},
+}
+"""Widths per budget; the paper budget keeps variBAD-repo RL²'s (GRU 128, embeddings 32/16/16, heads [128])."""
+
+
+METHOD = MethodSpec(
+    name="rl2",
+    config_cls=RL2Config,
+    build=RL2Agent,
+    family="on-policy",
+    budget_overrides=RL2_BUDGETS,
+)

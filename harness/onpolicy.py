@@ -1,0 +1,294 @@
+"""The on-policy meta-training loop shared by the recurrent PPO methods (RL², variBAD).
+
+Each iteration: sample ``num_tasks`` train tasks -> one trial of ``episodes_per_trial``
+episodes on each, all slots stepped together (`harness.collect.rollout`: one batched recurrent
+forward per step) -> the trials, padded into a `TrialBatch`, go to ``agent.learn`` (PPO epochs
+over minibatches of whole trials; variBAD's VAE steps) -> meta-test every ``eval_every``
+iterations with `harness.protocol.evaluate`, exactly as the off-policy loop does. Collection and
+learning are separate calls; the loop holds no method logic and computes no loss.
+
+The agent's recurrent state is reset only when a trial starts (``agent.reset``); between the
+episodes of a trial ``end_episode`` marks the boundary. The Gaussian samples behind the clipped
+actions are recorded agent-side (``raw_actions``), everything else comes from the rollout.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from harness.budgets import SuiteKind, protocol_for
+from harness.collect import Rollout, rollout
+from harness.config import RunConfig
+from harness.protocol import EvalResult, evaluate
+from harness.suites.base import TaskSuite
+from harness.trainer import IterationLog
+from harness.vec_env import VecMetaEnv
+from metacard.core.config import check
+from metacard.core.protocols import OnPolicyAgent, TrialBatch
+from metacard.core.seeding import numpy_stream, torch_stream
+
+NUMPY_STREAMS = ("collect", "tasks", "eval")
+TORCH_STREAMS = ("collect_act", "eval_act")
+
+
+@dataclass(frozen=True)
+class OnPolicySchedule:
+    num_iterations: int = 1000
+    """PPO updates (one per iteration)."""
+    num_tasks: int = 16
+    """Train tasks per iteration, one trial each, all in parallel slots (variBAD: 16 processes).
+    Drawn without replacement when there are enough train tasks, with replacement otherwise."""
+    episodes_per_trial: int = 3
+    """Episodes per trial with the recurrent state carried across them; match the meta-test
+    protocol's exploration + scored episodes so the policy is trained on what is scored."""
+    num_epochs: int = 2
+    """PPO passes over the iteration's trials."""
+    num_minibatches: int = 4
+    """Minibatches of whole trials per epoch (recurrent PPO keeps sequences intact)."""
+    eval_every: int = 25
+    """Iterations between meta-test evaluations (the last iteration is always evaluated)."""
+    checkpoint_every: int = 25
+    """Iterations between checkpoints (the last iteration always checkpoints)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "num_iterations",
+            "num_tasks",
+            "episodes_per_trial",
+            "num_epochs",
+            "num_minibatches",
+            "eval_every",
+            "checkpoint_every",
+        ):
+            check(getattr(self, name) >= 1, f"schedule.{name} must be >= 1, got {getattr(self, name)}")
+        check(
+            self.num_minibatches <= self.num_tasks,
+            f"schedule.num_minibatches ({self.num_minibatches}) must be <= schedule.num_tasks ({self.num_tasks}):"
+            " a minibatch holds whole trials",
+        )
+
+
+PAPER_FRAMES = {"mujoco": 100_000_000, "metaworld-ml1": 10_000_000, "toy": 2_000_000}
+"""Env steps of a paper-budget run: variBAD's num_frames = 1e8 for MuJoCo; for ML1 about 9 M per
+task (Meta-World's RL² ML45: 400 M over 45 tasks) rounded to 1e7; 2e6 for the toy (ours)."""
+
+PAPER_PPO_PASSES = {
+    "half-cheetah-dir": (16, 4),
+    "ant-goal": (2, 1),
+    "walker-rand-params": (2, 2),
+}
+"""(epochs, minibatches) of variBAD's per-env configs; other MuJoCo envs take walker's (the only
+official dynamics-changing config); ML1 takes garage RL²-PPO's 10 epochs over one minibatch."""
+
+
+def onpolicy_schedule_for(kind: SuiteKind, env: str, budget: str, horizon: int) -> OnPolicySchedule:
+    """The on-policy schedule of a budget; trials always match the budget's meta-test protocol."""
+    episodes = protocol_for(kind, budget).episodes_per_trial
+    if budget == "smoke":
+        return OnPolicySchedule(
+            num_iterations=2,
+            num_tasks=2,
+            episodes_per_trial=episodes,
+            num_epochs=1,
+            num_minibatches=1,
+            eval_every=1,
+            checkpoint_every=1,
+        )
+    if budget == "small":
+        if kind == "toy":
+            return OnPolicySchedule(
+                num_iterations=400,
+                num_tasks=16,
+                episodes_per_trial=episodes,
+                num_epochs=4,
+                num_minibatches=4,
+                eval_every=20,
+                checkpoint_every=20,
+            )
+        return OnPolicySchedule(
+            num_iterations=250,
+            num_tasks=10 if kind == "metaworld-ml1" else 16,
+            episodes_per_trial=episodes,
+            num_epochs=4,
+            num_minibatches=2,
+            eval_every=10,
+            checkpoint_every=10,
+        )
+    num_tasks = 10 if kind == "metaworld-ml1" else 16  # garage ML1 meta_batch_size; variBAD's 16 processes
+    if kind == "metaworld-ml1":
+        epochs, minibatches = 10, 1
+    elif kind == "mujoco":
+        epochs, minibatches = PAPER_PPO_PASSES.get(env, PAPER_PPO_PASSES["walker-rand-params"])
+    else:
+        epochs, minibatches = 2, 4
+    frames_per_iteration = num_tasks * episodes * horizon
+    return OnPolicySchedule(
+        num_iterations=math.ceil(PAPER_FRAMES[kind] / frames_per_iteration),
+        num_tasks=num_tasks,
+        episodes_per_trial=episodes,
+        num_epochs=epochs,
+        num_minibatches=minibatches,
+        eval_every=25,  # variBAD's eval_interval
+        checkpoint_every=25,
+    )
+
+
+def trials_from_rollout(out: Rollout, raw_actions: list[np.ndarray]) -> TrialBatch:
+    """One trial per slot of ``out`` (its episodes in order), zero-padded into [E, L, *] tensors."""
+    lengths = [t["obs"].shape[0] for t in out.transitions]
+    for slot, (n, raw) in enumerate(zip(lengths, raw_actions, strict=True)):
+        if raw.shape[0] != n:
+            raise RuntimeError(f"slot {slot}: the agent recorded {raw.shape[0]} actions for {n} steps")
+    e, longest = len(lengths), max(lengths)
+
+    def pad(key: str) -> np.ndarray:
+        first = out.transitions[0][key]
+        arr = np.zeros((e, longest, *first.shape[1:]), np.float32)
+        for s, t in enumerate(out.transitions):
+            arr[s, : lengths[s]] = t[key]
+        return arr
+
+    raw = np.zeros((e, longest, raw_actions[0].shape[1]), np.float32)
+    mask = np.zeros((e, longest), np.float32)
+    episode_end = np.zeros((e, longest), np.float32)
+    for s, n in enumerate(lengths):
+        raw[s, :n] = raw_actions[s]
+        mask[s, :n] = 1.0
+        episode_end[s, np.cumsum([ep.length for ep in out.episodes[s]]) - 1] = 1.0
+    t = torch.as_tensor
+    return TrialBatch(
+        obs=t(pad("obs")),
+        act=t(pad("act")),
+        raw_act=t(raw),
+        rew=t(pad("rew"))[..., 0],
+        next_obs=t(pad("next_obs")),
+        terminated=t(pad("terminated"))[..., 0],
+        episode_end=t(episode_end),
+        mask=t(mask),
+    )
+
+
+class OnPolicyTrainer:
+    """Owns the env slots, the random streams and the counters of one run; checkpointable.
+
+    Implements `harness.trainer.Trainer`. The agent must implement `OnPolicyAgent`.
+    """
+
+    def __init__(self, cfg: RunConfig, suite: TaskSuite, agent: OnPolicyAgent) -> None:
+        if not isinstance(cfg.schedule, OnPolicySchedule):
+            raise ValueError(f"the on-policy loop needs an OnPolicySchedule, got {type(cfg.schedule).__name__}")
+        if not isinstance(agent, OnPolicyAgent):
+            raise ValueError(f"{type(agent).__name__} does not implement OnPolicyAgent (raw_actions, learn)")
+        self.cfg, self.suite, self.agent = cfg, suite, agent
+        sch = cfg.schedule
+        probe = suite.make_env()
+        n_eval = max(self._eval_tasks("train"), self._eval_tasks("test"), key=len)
+        slots = max(sch.num_tasks, min(len(suite.train_tasks), 10), len(n_eval))
+        self.vec = VecMetaEnv([probe] + [suite.make_env() for _ in range(slots - 1)], cfg.horizon)
+        self.rngs = {n: numpy_stream(cfg.seed, n) for n in NUMPY_STREAMS}
+        self.generators = {n: torch_stream(cfg.seed, n) for n in TORCH_STREAMS}
+        self.iteration = 0  # completed iterations
+        self.env_steps = 0
+
+    def _eval_tasks(self, split: str) -> list:
+        p = self.cfg.protocol
+        tasks = self.suite.train_tasks if split == "train" else self.suite.test_tasks
+        limit = p.max_train_tasks if split == "train" else p.max_test_tasks
+        return tasks[:limit] if limit is not None else tasks
+
+    # ---- collection -------------------------------------------------------------------------
+    def sample_tasks(self) -> np.ndarray:
+        n_train, k = len(self.suite.train_tasks), self.cfg.schedule.num_tasks
+        return self.rngs["tasks"].choice(n_train, size=k, replace=k > n_train)
+
+    def collect(self, task_ids: np.ndarray) -> tuple[TrialBatch, Rollout]:
+        """One trial per task, all slots at once; the recurrent state is carried across its episodes."""
+        self.vec.set_tasks([self.suite.train_tasks[t] for t in task_ids])
+        self.agent.reset(len(task_ids), self.generators["collect_act"])
+        out = rollout(
+            self.vec,
+            self.agent,
+            self.rngs["collect"],
+            num_slots=len(task_ids),
+            deterministic=False,
+            num_episodes=self.cfg.schedule.episodes_per_trial,
+            between_episodes=lambda slots, _done: self.agent.end_episode(slots, infer=True),
+        )
+        self.env_steps += out.num_steps
+        return trials_from_rollout(out, self.agent.raw_actions()), out
+
+    # ---- evaluation -------------------------------------------------------------------------
+    def evaluate(self) -> dict[str, EvalResult]:
+        return {
+            split: evaluate(
+                self.agent,
+                self.vec,
+                self._eval_tasks(split),
+                self.cfg.protocol,
+                self.rngs["eval"],
+                self.generators["eval_act"],
+            )
+            for split in ("train", "test")
+        }
+
+    def run_iteration(self, clock: Callable[[], float]) -> IterationLog:
+        sch = self.cfg.schedule
+        t0 = clock()
+        steps0 = self.env_steps
+        trials, out = self.collect(self.sample_tasks())
+        t1 = clock()
+        metrics = {f"train/{k}": v for k, v in self.agent.learn(trials, sch.num_epochs, sch.num_minibatches).items()}
+        t2 = clock()
+        self.iteration += 1
+        evals = self.evaluate() if self.iteration % sch.eval_every == 0 or self.iteration == sch.num_iterations else {}
+        t3 = clock()
+        returns = np.asarray([[ep.ret for ep in eps] for eps in out.episodes])  # [E, episodes]
+        metrics["train/trial_return"] = float(returns.sum(1).mean())
+        for k, r in enumerate(returns.mean(0)):
+            metrics[f"train/return_episode_{k + 1}"] = float(r)
+        for split, res in evals.items():
+            metrics[f"eval/{split}/success_rate"] = res.success_rate
+            metrics[f"eval/{split}/return"] = res.ret
+            for k, r in enumerate(res.returns_by_episode):
+                metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)
+        metrics.update(
+            {
+                "time/env_steps_per_s": (self.env_steps - steps0) / max(t1 - t0, 1e-9),
+                "time/update_s": t2 - t1,
+                "time/eval_s": t3 - t2,
+                "progress/iteration": float(self.iteration),
+            }
+        )
+        return IterationLog(self.iteration, self.env_steps, metrics, evals)
+
+    # ---- checkpointing ----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "agent": self.agent.state_dict(),
+            "rngs": {n: g.bit_generator.state for n, g in self.rngs.items()},
+            "generators": {n: g.get_state() for n, g in self.generators.items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.iteration, self.env_steps = int(state["iteration"]), int(state["env_steps"])
+        self.agent.load_state_dict(state["agent"])
+        for n, s in state["rngs"].items():
+            self.rngs[n].bit_generator.state = s
+        for n, s in state["generators"].items():
+            self.generators[n].set_state(s)
+
+    def total_env_steps(self) -> int:
+        """Training env steps of the whole run if no episode terminates early (an upper bound)."""
+        sch = self.cfg.schedule
+        return sch.num_iterations * sch.num_tasks * sch.episodes_per_trial * self.cfg.horizon
+
+    def close(self) -> None:
+        self.vec.close()

@@ -1,0 +1,137 @@
+"""The on-policy loop: trial batches, schedules per budget, determinism, bit-identical resume, tracking."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from harness import checkpoint
+from harness.cli import main
+from harness.collect import Episode, Rollout
+from harness.config import resolve
+from harness.onpolicy import OnPolicySchedule, onpolicy_schedule_for, trials_from_rollout
+from harness.registry import get_method
+from harness.suites import make_suite
+from harness.trainer import make_trainer
+from metacard.core.seeding import seed_torch_init, torch_stream
+
+METHODS = ("rl2", "varibad")
+
+
+def _build(method: str, env: str = "point-robot", seed: int = 0, **overrides):
+    cfg = resolve(method, env, seed, "smoke", overrides={"schedule.num_iterations": 3, **overrides})
+    suite = make_suite(env, seed, cfg.suite)
+    probe = suite.make_env()
+    seed_torch_init(seed)
+    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
+    probe.close()
+    return make_trainer(cfg, suite, agent)
+
+
+def _metrics(log) -> dict[str, float]:
+    return {k: v for k, v in log.metrics.items() if not k.startswith("time/")}
+
+
+def test_trials_from_rollout_pads_trials_and_marks_episode_ends() -> None:
+    def slot(n: int, offset: float) -> dict[str, np.ndarray]:
+        return {
+            "obs": np.arange(n, dtype=np.float32)[:, None] + offset,
+            "act": np.full((n, 1), 0.5, np.float32),
+            "rew": np.arange(n, dtype=np.float32)[:, None],
+            "next_obs": np.arange(1, n + 1, dtype=np.float32)[:, None] + offset,
+            "terminated": np.zeros((n, 1), np.float32),
+        }
+
+    out = Rollout(
+        [slot(5, 0.0), slot(3, 10.0)],
+        [[Episode(0.0, False, 2), Episode(0.0, False, 3)], [Episode(0.0, False, 1), Episode(0.0, False, 2)]],
+    )
+    raw = [np.full((5, 1), 2.0, np.float32), np.full((3, 1), -2.0, np.float32)]
+    trials = trials_from_rollout(out, raw)
+    assert trials.obs.shape == (2, 5, 1) and trials.rew.shape == (2, 5)
+    assert trials.mask.tolist() == [[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]]
+    assert trials.episode_end.tolist() == [[0, 1, 0, 0, 1], [1, 0, 1, 0, 0]]
+    assert trials.raw_act[1, :, 0].tolist() == [-2, -2, -2, 0, 0] and trials.obs[1, 2, 0] == 12.0
+    assert trials.num_steps == 8 and trials.select(torch.tensor([1])).num_trials == 1
+    with pytest.raises(RuntimeError, match="recorded"):
+        trials_from_rollout(out, [raw[0], raw[0]])
+
+
+def test_schedules_match_the_protocol_and_the_paper_budget_uses_variBAD_values() -> None:
+    for env in ("point-robot", "door-close", "half-cheetah-dir"):
+        for budget in ("smoke", "small", "paper"):
+            cfg = resolve("rl2", env, budget=budget)
+            assert isinstance(cfg.schedule, OnPolicySchedule)
+            assert cfg.schedule.episodes_per_trial == cfg.protocol.episodes_per_trial
+    paper = onpolicy_schedule_for("mujoco", "half-cheetah-dir", "paper", 200)
+    assert (paper.num_tasks, paper.num_epochs, paper.num_minibatches) == (16, 16, 4)
+    assert paper.num_iterations == math.ceil(1e8 / (16 * 3 * 200))
+    assert onpolicy_schedule_for("mujoco", "ant-goal", "paper", 200).num_epochs == 2
+    with pytest.raises(ValueError, match="num_minibatches"):
+        OnPolicySchedule(num_tasks=2, num_minibatches=4)
+    with pytest.raises(ValueError, match="num_iterations"):
+        OnPolicySchedule(num_iterations=0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_same_seed_gives_identical_metrics(method: str) -> None:
+    runs = []
+    for _ in range(2):
+        trainer = _build(method)
+        runs.append([_metrics(trainer.run_iteration(time.perf_counter)) for _ in range(2)])
+        trainer.close()
+    assert runs[0] == runs[1]
+    other = _build(method, seed=1)
+    assert _metrics(other.run_iteration(time.perf_counter)) != runs[0][0]
+    other.close()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_resume_from_a_checkpoint_is_bit_identical(method: str, tmp_path: Path) -> None:
+    straight = _build(method)
+    expected = [_metrics(straight.run_iteration(time.perf_counter)) for _ in range(3)]
+    straight.close()
+    first = _build(method)
+    first.run_iteration(time.perf_counter)
+    checkpoint.save(tmp_path / "ck.pt", {"format": 1, "trainer": first.state_dict()})
+    first.close()
+    resumed = _build(method)  # a fresh process: new agent, new envs, then the checkpoint
+    resumed.load_state_dict(checkpoint.load(tmp_path / "ck.pt")["trainer"])
+    assert resumed.iteration == 1
+    got = [_metrics(resumed.run_iteration(time.perf_counter)) for _ in range(2)]
+    resumed.close()
+    assert got == expected[1:]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_harness_run_tracks_an_on_policy_run_like_any_other(method: str, mlflow_uri: str, tmp_path: Path) -> None:
+    argv = [
+        "run",
+        "--method",
+        method,
+        "--env",
+        "point-robot",
+        "--budget",
+        "smoke",
+        "--tracking-uri",
+        mlflow_uri,
+        "--checkpoint-dir",
+        str(tmp_path / "ck"),
+        "--no-progress",
+    ]
+    assert main(argv) == 0
+    client = MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("metacard-bench").experiment_id])
+    assert run.info.status == "FINISHED" and run.data.tags["method"] == method
+    assert run.data.params["schedule.episodes_per_trial"] == "3"
+    for key in ("eval/train/success_rate", "eval/test/return", "train/loss/policy", "train/trial_return"):
+        assert key in run.data.metrics, key
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/test/return")]
+    assert len(steps) == 2 and steps == sorted(steps) and steps[0] > 0
+    assert {"config.json", "latents.npz", "checkpoints"} <= {a.path for a in client.list_artifacts(run.info.run_id)}

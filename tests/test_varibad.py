@@ -1,0 +1,265 @@
+"""variBAD: belief semantics, the ELBO terms by hand, gradient routing (no RL gradient into the encoder), contract."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from baselines.varibad import VariBADAgent, VariBADConfig, gaussian_kl, kl_to_previous, subsample
+from harness.collect import rollout
+from harness.config import resolve
+from harness.onpolicy import trials_from_rollout
+from harness.registry import get_method
+from harness.suites import make_suite
+from harness.trainer import make_trainer
+from metacard.core.protocols import OnPolicyAgent, TrialBatch
+from metacard.core.seeding import seed_torch_init
+from metacard.core.types import TransitionBatch
+
+OBS, ACT = 2, 2
+TINY = {
+    "latent_dim": 2,
+    "encoder_hidden": 8,
+    "state_embed": 4,
+    "action_embed": 4,
+    "reward_embed": 4,
+    "policy_hidden": (8,),
+    "policy_embed": 4,
+    "reward_decoder_hidden": (8,),
+    "state_decoder_hidden": (8,),
+    "precollect_frames": 0,
+}
+
+
+def _agent(seed: int = 0, **kw) -> VariBADAgent:
+    torch.manual_seed(seed)
+    return VariBADAgent(VariBADConfig(**{**TINY, **kw}), OBS, ACT, torch.Generator().manual_seed(seed))
+
+
+def _step(agent, obs, active=None):
+    e = obs.shape[0]
+    act = agent.act(obs, deterministic=False)
+    agent.observe(obs, act, np.ones(e, np.float32), obs + 0.1, np.ones(e, bool) if active is None else active)
+    return act
+
+
+def _trainer(env: str = "point-robot", **overrides):
+    cfg = resolve("varibad", env, budget="smoke", overrides={"schedule.num_iterations": 3, **overrides})
+    suite = make_suite(env, 0, cfg.suite)
+    probe = suite.make_env()
+    seed_torch_init(0)
+    agent = get_method("varibad").build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
+    return cfg, suite, agent, make_trainer(cfg, suite, agent)
+
+
+def _random_trials(n: int = 3, length: int = 6, seed: int = 0) -> TrialBatch:
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(n, length)
+    mask[1, 4:] = 0.0  # a shorter trial, padded
+    episode_end = torch.zeros(n, length)
+    episode_end[:, 2] = 1.0
+    act = torch.rand(n, length, ACT, generator=g) * 2 - 1
+    return TrialBatch(
+        obs=torch.randn(n, length, OBS, generator=g) * mask[..., None],
+        act=act * mask[..., None],
+        raw_act=act * mask[..., None],
+        rew=torch.randn(n, length, generator=g) * mask,
+        next_obs=torch.randn(n, length, OBS, generator=g) * mask[..., None],
+        terminated=torch.zeros(n, length),
+        episode_end=episode_end * mask,
+        mask=mask,
+    )
+
+
+def test_belief_starts_at_the_learned_prior_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
+    agent = _agent()
+    agent.reset(3, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        prior_mu, prior_logvar = agent.encoder.posterior(torch.zeros(1, agent.cfg.encoder_hidden))
+    torch.testing.assert_close(agent.mu, prior_mu.expand(3, -1))
+    torch.testing.assert_close(agent.logvar, prior_logvar.expand(3, -1))
+    obs = np.random.default_rng(0).normal(size=(3, OBS)).astype(np.float32)
+    for _ in range(3):
+        _step(agent, obs)
+    mu = agent.mu.clone()
+    assert not torch.allclose(mu, prior_mu.expand(3, -1))
+    agent.end_episode(np.array([0, 1, 2]), infer=False)
+    torch.testing.assert_close(agent.mu, mu)
+    np.testing.assert_array_equal(agent.belief_mean(), mu.numpy())
+    _step(agent, obs, active=np.array([True, False, True]))
+    torch.testing.assert_close(agent.mu[1], mu[1])  # an inactive slot's belief does not move
+    agent.reset(3, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(agent.mu, prior_mu.expand(3, -1))
+
+
+def test_gaussian_kl_by_hand() -> None:
+    z = torch.zeros(1)
+    # KL(N(1, 1) ‖ N(0, 1)) = ½ (0 − 0 − 1 + 1 + 1) = 0.5
+    torch.testing.assert_close(gaussian_kl(torch.ones(1), z, z, z), torch.tensor(0.5))
+    # KL(N(0, 2) ‖ N(0, 1)) = ½ (−ln 2 − 1 + 2) ;  KL(N(0, 1) ‖ N(1, 2)) = ½ (ln 2 − 1 + ½ + ½)
+    ln2 = torch.tensor([math.log(2.0)])
+    torch.testing.assert_close(gaussian_kl(z, ln2, z, z), torch.tensor(0.5 * (1 - math.log(2))))
+    torch.testing.assert_close(gaussian_kl(z, z, torch.ones(1), ln2), torch.tensor(0.5 * math.log(2)))
+
+
+def test_kl_is_to_the_previous_posterior_with_a_standard_normal_before_the_prior() -> None:
+    mu = torch.tensor([[[1.0], [1.0], [3.0]]])  # q_0, q_1, q_2 with Z = 1
+    logvar = torch.tensor([[[0.0], [math.log(2.0)], [math.log(2.0)]]])
+    kl = kl_to_previous(mu, logvar)[0]
+    # q_0 vs N(0, 1): 0.5;  q_1 = N(1, 2) vs q_0 = N(1, 1): ½(−ln2 − 1 + 2);  q_2 = N(3, 2) vs q_1: ½(0 − 1 + 1 + 4/2)
+    torch.testing.assert_close(kl, torch.tensor([0.5, 0.5 * (1 - math.log(2)), 1.0]))
+
+
+def test_subsample_picks_distinct_valid_indices_and_zero_weights_filler() -> None:
+    valid = torch.tensor([[1.0, 1, 1, 1, 1, 1], [1, 1, 0, 0, 0, 0]])
+    index, weight = subsample(valid, 4, torch.Generator().manual_seed(0))
+    assert index.shape == (2, 4)
+    assert len(set(index[0].tolist())) == 4 and weight[0].tolist() == [1.0] * 4
+    assert set(index[1, :2].tolist()) == {0, 1} and weight[1].tolist() == [1.0, 1.0, 0.0, 0.0]
+    everything, w = subsample(valid, None, torch.Generator())
+    assert everything.shape == (2, 6) and torch.equal(w, valid)
+
+
+def test_elbo_terms_match_a_hand_computation_over_every_posterior_and_every_transition() -> None:
+    agent = _agent(decode_state=True, subsample_elbos=None, subsample_decodes=None, tbptt_steps=None)
+    trials = _random_trials()
+    gen_state = agent.generator.get_state()
+    terms = agent.vae_losses(trials)
+    with torch.no_grad():
+        mu, logvar = agent.encoder.posteriors(trials)  # [n, T + 1, Z]
+        eps = torch.randn(mu.shape, generator=torch.Generator().set_state(gen_state))
+        lengths = trials.mask.sum(1).long().tolist()
+        rew, state, kl = 0.0, 0.0, 0.0
+        for i, length in enumerate(lengths):
+            for t in range(length + 1):  # q_0 (prior) .. q_T
+                m = mu[i, t] + (0.5 * logvar[i, t]).exp() * eps[i, t]
+                prev_mu = mu[i, t - 1] if t else torch.zeros_like(m)
+                prev_lv = logvar[i, t - 1] if t else torch.zeros_like(m)
+                var, prev_var = logvar[i, t].exp(), prev_lv.exp()
+                kl += float(
+                    0.5 * (prev_lv - logvar[i, t] - 1 + var / prev_var + (mu[i, t] - prev_mu) ** 2 / prev_var).sum()
+                )
+                for j in range(length):  # decode the whole trial, past and future
+                    r_hat = agent.reward_decoder(m, trials.obs[i, j], trials.act[i, j], trials.next_obs[i, j])
+                    rew += float((r_hat - trials.rew[i, j]) ** 2)
+                    s_hat = agent.state_decoder(m, trials.obs[i, j], trials.act[i, j])
+                    state += float(((s_hat - trials.next_obs[i, j]) ** 2).mean())
+    n = len(lengths)
+    assert terms.reward.item() == pytest.approx(rew / n, rel=1e-4)
+    assert terms.state.item() == pytest.approx(state / n, rel=1e-4)
+    assert terms.kl.item() == pytest.approx(kl / n, rel=1e-4)
+    cfg = agent.cfg
+    total = cfg.reward_loss_coef * terms.reward + cfg.state_loss_coef * terms.state + cfg.kl_weight * terms.kl
+    torch.testing.assert_close(terms.total(cfg), total)
+
+
+def test_subsampled_elbo_is_finite_and_tbptt_keeps_gradients_flowing() -> None:
+    agent = _agent(subsample_elbos=3, subsample_decodes=2, tbptt_steps=2)
+    terms = agent.vae_losses(_random_trials())
+    terms.total(agent.cfg).backward()
+    assert all(torch.isfinite(t) for t in (terms.reward, terms.kl))
+    assert agent.encoder.gru.weight_hh_l0.grad.abs().sum() > 0
+
+
+def test_no_policy_gradient_reaches_the_encoder() -> None:
+    """PPO steps the policy only; the VAE steps the encoder and decoders only."""
+    cfg, suite, agent, trainer = _trainer(**{"algo.num_vae_updates": 0})
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    enc = copy.deepcopy(agent.encoder.state_dict())
+    pol = copy.deepcopy(agent.policy.state_dict())
+    agent.learn(trials, 2, 1)
+    assert all(torch.equal(enc[k], v) for k, v in agent.encoder.state_dict().items())
+    assert any(not torch.equal(pol[k], v) for k, v in agent.policy.state_dict().items())
+    agent.policy.zero_grad()
+    agent.vae_losses(trials).total(agent.cfg).backward()
+    assert all(p.grad is None for p in agent.policy.parameters())
+    assert agent.encoder.gru.weight_ih_l0.grad.abs().sum() > 0
+    pol = copy.deepcopy(agent.policy.state_dict())
+    agent.vae_step()
+    assert all(torch.equal(pol[k], v) for k, v in agent.policy.state_dict().items())
+    assert any(not torch.equal(enc[k], v) for k, v in agent.encoder.state_dict().items())
+
+
+def test_policy_inputs_at_update_reproduce_the_acting_beliefs() -> None:
+    cfg, suite, agent, trainer = _trainer()
+    trainer.run_iteration(lambda: 0.0)  # non-trivial normalisers and weights
+    trainer.vec.set_tasks(suite.train_tasks[:2])
+    agent.reset(2, torch.Generator().manual_seed(3))
+    out = rollout(
+        trainer.vec,
+        agent,
+        np.random.default_rng(0),
+        num_slots=2,
+        deterministic=True,
+        num_episodes=3,
+        between_episodes=lambda s, _d: agent.end_episode(s, infer=True),
+    )
+    trials = trials_from_rollout(out, agent.raw_actions())
+    trainer.close()
+    with torch.no_grad():
+        mu, logvar = agent.encoder.posteriors(trials)
+        obs, latent = agent.policy_inputs(trials.obs, mu[:, :-1], logvar[:, :-1])
+        mean, _, _ = agent.policy(obs, latent)
+    torch.testing.assert_close(mean, trials.raw_act, atol=1e-5, rtol=1e-5)
+
+
+def test_dynamics_tasks_decode_states_and_reward_tasks_do_not() -> None:
+    assert resolve("varibad", "point-robot-wind", budget="smoke").algo.decode_state
+    assert not resolve("varibad", "point-robot", budget="smoke").algo.decode_state
+    assert resolve("varibad", "point-robot", budget="smoke").algo.decode_reward
+    with pytest.raises(ValueError, match="decoder"):
+        VariBADConfig(decode_reward=False, decode_state=False)
+
+
+def test_precollection_delays_every_update() -> None:
+    cfg, suite, agent, trainer = _trainer(**{"algo.precollect_frames": 10_000})
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    before = copy.deepcopy(agent.state_dict()["nets"])
+    stats = agent.learn(trials, 1, 1)
+    assert stats == {"vae/buffer_trials": 2.0}
+    assert all(torch.equal(before[n][k], v) for n, s in agent.state_dict()["nets"].items() for k, v in s.items())
+
+
+def test_vae_buffer_keeps_the_most_recent_trials() -> None:
+    agent = _agent(vae_buffer_trials=4)
+    for seed in range(3):
+        agent.buffer.add(_random_trials(seed=seed))
+    assert len(agent.buffer) == 4 and agent.buffer.frames_added == 3 * (6 + 4 + 6)
+    batch = agent.buffer.sample(10, torch.Generator().manual_seed(0))
+    assert batch.num_trials == 4 and batch.obs.shape[1] == 6
+    newest = _random_trials(seed=2)
+    stored = [t["rew"] for t in agent.buffer.trials]
+    assert any(torch.equal(s, newest.rew[2]) for s in stored)
+
+
+def test_contract_shapes_update_and_state_dict_round_trip() -> None:
+    cfg, suite, agent, trainer = _trainer()
+    assert isinstance(agent, OnPolicyAgent)
+    assert agent.latent_dim == cfg.algo.latent_dim
+    before = copy.deepcopy(agent.state_dict()["nets"])
+    trainer.run_iteration(lambda: 0.0)
+    trainer.close()
+    after = agent.state_dict()["nets"]
+    for net in ("encoder", "policy", "reward_decoder"):
+        assert any(not torch.equal(before[net][k], v) for k, v in after[net].items()), net
+    clone = _trainer()[2]
+    clone.load_state_dict(copy.deepcopy(agent.state_dict()))
+    assert len(clone.buffer) == len(agent.buffer)
+    obs = np.random.default_rng(3).normal(size=(4, OBS)).astype(np.float32)
+    acts = []
+    for a in (agent, clone):
+        a.reset(4, torch.Generator().manual_seed(7))
+        first = a.act(obs, deterministic=False)
+        a.observe(obs, first, np.ones(4, np.float32), obs, np.ones(4, bool))
+        acts.append(np.stack([first, a.act(obs, deterministic=False)]))
+        assert np.all(np.abs(acts[-1]) <= 1.0)
+    np.testing.assert_array_equal(acts[0], acts[1])
+    ctx = TransitionBatch(*(torch.randn(2, 5, d) for d in (OBS, ACT, 1, OBS)), torch.zeros(2, 5, 1))
+    agent.condition(np.array([0, 3]), ctx)
+    assert agent.belief_mean().shape == (4, cfg.algo.latent_dim)

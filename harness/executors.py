@@ -1,0 +1,387 @@
+"""Running a study's jobs in isolation: local worker processes, or a Dask distributed cluster.
+
+Both executors run top-level functions on picklable items and return one `Outcome` per item:
+an exception in a job, or the death of the process running it, fails that job only.
+`run_grid` runs a grid's cells this way, all logging to one MLflow store: FINISHED cells are
+reused without being dispatched, interrupted ones resume from their checkpoints (`harness.run`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import sys
+import time
+import traceback
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from harness.grid import Cell
+
+if TYPE_CHECKING:
+    from harness.run import RunOptions, RunOutcome
+
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+class ExecutorError(RuntimeError):
+    """The executor itself cannot run (e.g. no Dask scheduler at the address given)."""
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of one job."""
+
+    name: str
+    value: Any = None
+    error: str | None = None
+    """One line, ``"ExceptionType: message"``; None when the job succeeded."""
+    traceback: str | None = None
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def error_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+def guarded(fn: Callable[[Any], Any], item: Any, name: str) -> Outcome:
+    """Run ``fn(item)``; an exception becomes a failed `Outcome` (KeyboardInterrupt still stops the worker)."""
+    start = time.perf_counter()
+    try:
+        value = fn(item)
+    except Exception as exc:  # noqa: BLE001 - one failing job must not stop the others
+        return Outcome(name, None, error_line(exc), traceback.format_exc(), time.perf_counter() - start)
+    return Outcome(name, value, None, None, time.perf_counter() - start)
+
+
+OnDone = Callable[[int, Outcome], None]
+
+
+class Executor(Protocol):
+    description: str
+
+    def map(
+        self, fn: Callable[[Any], Any], items: Sequence[Any], names: Sequence[str], on_done: OnDone | None = None
+    ) -> list[Outcome]:
+        """``fn`` over ``items`` in isolation; outcomes in the order of ``items``; ``on_done(index, outcome)``
+        is called in this process as each job ends."""
+        ...
+
+
+def default_workers() -> int:
+    """One worker per core available to this process."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# ---- local processes ------------------------------------------------------------------------
+
+
+def _worker_main(conn: Connection) -> None:
+    """A local worker: one torch thread, jobs from ``conn`` until it sends None."""
+    import torch
+
+    torch.set_num_threads(1)
+    try:
+        while (job := conn.recv()) is not None:
+            index, fn, item, name = job
+            conn.send((index, guarded(fn, item, name)))
+    except (KeyboardInterrupt, EOFError):  # Ctrl-C reaches every worker; the parent reports it
+        return
+
+
+@contextmanager
+def _single_threaded_env() -> Iterator[None]:
+    """BLAS/OpenMP pools of spawned workers read these at import: one thread each, like torch."""
+    saved = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
+    os.environ.update(dict.fromkeys(SINGLE_THREAD_ENV, "1"))
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+class LocalExecutor:
+    """``workers`` spawned processes (default: one per core), each running jobs one after another.
+
+    Spawn, not fork: a forked child would share the parent's SQLite connections and torch thread
+    pools. A worker that dies (segfault, out of memory) fails the job it was running and is
+    replaced; the other jobs continue.
+    """
+
+    def __init__(self, workers: int | None = None) -> None:
+        if workers is not None and workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {workers}")
+        self.workers = workers or default_workers()
+        self.description = f"{self.workers} local worker process{'es' if self.workers > 1 else ''}"
+
+    def map(
+        self, fn: Callable[[Any], Any], items: Sequence[Any], names: Sequence[str], on_done: OnDone | None = None
+    ) -> list[Outcome]:
+        results: list[Outcome | None] = [None] * len(items)
+        todo = deque(range(len(items)))
+        ctx = multiprocessing.get_context("spawn")
+        running: dict[Connection, tuple[multiprocessing.process.BaseProcess, int]] = {}
+        started: dict[int, float] = {}
+        procs: list[multiprocessing.process.BaseProcess] = []
+
+        def finish(index: int, outcome: Outcome) -> None:
+            results[index] = outcome
+            if on_done is not None:
+                on_done(index, outcome)
+
+        def dispatch(conn: Connection, proc: multiprocessing.process.BaseProcess) -> None:
+            if not todo:
+                conn.send(None)
+                return
+            index = todo.popleft()
+            running[conn] = (proc, index)
+            started[index] = time.perf_counter()
+            conn.send((index, fn, items[index], names[index]))
+
+        def start_worker() -> None:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child,), name=f"harness-worker-{uuid.uuid4().hex[:6]}")
+            with _single_threaded_env():
+                proc.start()
+            procs.append(proc)
+            child.close()
+            dispatch(parent, proc)
+
+        try:
+            for _ in range(min(self.workers, len(items))):
+                start_worker()
+            while running:
+                sentinels = {proc.sentinel: conn for conn, (proc, _) in running.items()}
+                handled: set[Connection] = set()
+                for ready in wait([*running, *sentinels]):
+                    conn = sentinels.get(ready, ready)
+                    if conn in handled or conn not in running:
+                        continue  # its other handle was ready in this round too
+                    handled.add(conn)
+                    proc, index = running.pop(conn)
+                    try:
+                        got, outcome = conn.recv()  # a result, even if the worker exited right after
+                    except (EOFError, OSError):
+                        proc.join()
+                        msg = f"worker process died (exit code {proc.exitcode})"
+                        finish(index, Outcome(names[index], None, msg, None, time.perf_counter() - started[index]))
+                    else:
+                        finish(got, outcome)
+                        if proc.is_alive():
+                            dispatch(conn, proc)
+                            continue
+                    conn.close()
+                    if todo:
+                        start_worker()
+        finally:
+            _stop_workers(list(running.items()))
+            for proc in procs:
+                proc.join(5)
+        return [r for r in results if r is not None]
+
+
+def _stop_workers(workers: list[tuple[Connection, tuple[multiprocessing.process.BaseProcess, int]]]) -> None:
+    """After an interrupt: let workers mark their MLflow runs KILLED (they saw Ctrl-C too), then stop them."""
+    for conn, (proc, _) in workers:
+        proc.join(5)
+        if proc.is_alive() and proc.pid is not None:
+            os.kill(proc.pid, signal.SIGINT)  # e.g. the parent alone was interrupted
+            proc.join(10)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join()
+        conn.close()
+
+
+# ---- Dask -----------------------------------------------------------------------------------
+
+
+class DaskExecutor:
+    """Jobs as Dask tasks on the cluster whose scheduler listens at ``scheduler`` (``tcp://host:8786``).
+
+    Workers must import this repository (same code, same environment). A worker that dies is
+    retried by Dask on another worker (``distributed.scheduler.allowed-failures``), then fails that job.
+    """
+
+    def __init__(self, scheduler: str, connect_timeout_s: float = 10.0) -> None:
+        self.scheduler = scheduler
+        self.connect_timeout_s = connect_timeout_s
+        self.description = f"Dask cluster at {scheduler}"
+
+    def map(
+        self, fn: Callable[[Any], Any], items: Sequence[Any], names: Sequence[str], on_done: OnDone | None = None
+    ) -> list[Outcome]:
+        from distributed import Client, as_completed
+
+        if not items:
+            return []
+        try:
+            client = Client(self.scheduler, timeout=self.connect_timeout_s)
+        except (OSError, TimeoutError) as exc:
+            raise ExecutorError(
+                f"cannot connect to the Dask scheduler at {self.scheduler}: {error_line(exc)}"
+            ) from None
+        results: list[Outcome | None] = [None] * len(items)
+        with client:
+            futures = {
+                client.submit(guarded, fn, item, name, key=f"{name}-{uuid.uuid4().hex[:8]}", pure=False): i
+                for i, (item, name) in enumerate(zip(items, names, strict=True))
+            }
+            for future in as_completed(futures):
+                i = futures[future]
+                try:
+                    outcome = future.result()
+                except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this job only
+                    outcome = Outcome(names[i], None, f"dask: {error_line(exc)}")
+                results[i] = outcome
+                if on_done is not None:
+                    on_done(i, outcome)
+        return [r for r in results if r is not None]
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
+    if scheduler is not None:
+        if workers is not None:
+            raise ValueError("--workers and --scheduler exclude each other (the cluster has its own workers)")
+        return DaskExecutor(scheduler)
+    return LocalExecutor(workers)
+
+
+# ---- grids ----------------------------------------------------------------------------------
+
+
+def absolute_tracking_uri(uri: str) -> str:
+    """Every worker must reach the same store: a relative SQLite path is made absolute here
+    (workers may run elsewhere); server and database URIs pass unchanged."""
+    if uri.startswith("sqlite:///"):
+        path, sep, query = uri.removeprefix("sqlite:///").partition("?")
+        return f"sqlite:///{Path(path).resolve()}{sep}{query}"
+    if uri.startswith(("file:", "sqlite:")) or "://" not in uri:
+        raise ValueError(
+            f"tracking URI {uri!r} cannot be shared by workers; use sqlite:///path/to/mlflow.db or http://host:port"
+        )
+    return uri
+
+
+@dataclass(frozen=True)
+class CellResult:
+    cell: Cell
+    status: str
+    """"finished", "resumed-finished", "reused" (an identical run had FINISHED) or "failed"."""
+    run_id: str | None = None
+    error: str | None = None
+    traceback: str | None = None
+    wall_s: float = 0.0
+
+    @property
+    def failed(self) -> bool:
+        return self.status == "failed"
+
+
+def finished_runs(tracking_uri: str, experiment: str) -> dict[str, str]:
+    """config_hash -> run id of the FINISHED runs of ``experiment``, creating the experiment if needed
+    (here, once, rather than racing in every worker)."""
+    from harness.tracking import Tracker
+
+    tracker = Tracker(tracking_uri, experiment)
+    found: dict[str, str] = {}
+    token = None
+    while True:
+        page = tracker.client.search_runs(
+            [tracker.experiment_id], "attributes.status = 'FINISHED'", max_results=1000, page_token=token
+        )
+        for run in page:
+            if "config_hash" in run.data.tags:
+                found.setdefault(run.data.tags["config_hash"], run.info.run_id)
+        token = page.token
+        if not token:
+            return found
+
+
+def _run_cell(job: tuple[Any, RunOptions]) -> RunOutcome:
+    from harness.run import run
+
+    config, opts = job
+    dispatched_ms = int(time.time() * 1000)
+    out = run(config, opts)
+    if out.status == "finished":  # harness.run does not say whether it continued an interrupted run
+        from mlflow.tracking import MlflowClient
+
+        if MlflowClient(opts.tracking_uri).get_run(out.run_id).info.start_time < dispatched_ms:
+            out = replace(out, status="resumed-finished")
+    return out
+
+
+def run_grid(
+    cells: Sequence[Cell],
+    opts: RunOptions,
+    executor: Executor,
+    on_result: Callable[[CellResult], None] | None = None,
+) -> list[CellResult]:
+    """Run (or reuse, or resume) every cell; results in the order of ``cells``.
+
+    ``opts`` applies to every cell; its tracking URI and checkpoint folder are made absolute first.
+    Raises only for problems of the whole grid (store unreachable, bad URI, no scheduler).
+    """
+    opts = replace(
+        opts,
+        tracking_uri=absolute_tracking_uri(opts.tracking_uri),
+        checkpoint_dir=Path(opts.checkpoint_dir).resolve(),
+    )
+    done = {} if opts.fresh else finished_runs(opts.tracking_uri, opts.experiment)
+    results: list[CellResult | None] = [None] * len(cells)
+    todo = []
+    for i, cell in enumerate(cells):
+        run_id = done.get(cell.config.config_hash)
+        if run_id is None:
+            todo.append(i)
+            continue
+        results[i] = CellResult(cell, "reused", run_id)
+        if on_result is not None:
+            on_result(results[i])
+
+    def record(k: int, outcome: Outcome) -> None:
+        cell = cells[todo[k]]
+        if outcome.ok:
+            res = CellResult(cell, outcome.value.status, outcome.value.run_id, wall_s=outcome.wall_s)
+        else:
+            res = CellResult(cell, "failed", None, outcome.error, outcome.traceback, outcome.wall_s)
+        results[todo[k]] = res
+        if on_result is not None:
+            on_result(res)
+
+    jobs = [(cells[i].config, opts) for i in todo]
+    executor.map(_run_cell, jobs, [cells[i].name for i in todo], record)
+    return [r for r in results if r is not None]
+
+
+def print_progress(total: int) -> Callable[[CellResult], None]:
+    """An ``on_result`` callback: one line per cell on stderr."""
+    count = 0
+
+    def show(res: CellResult) -> None:
+        nonlocal count
+        count += 1
+        detail = f": {res.error}" if res.error else f" ({res.wall_s:.1f} s)" if res.status != "reused" else ""
+        print(f"[{count:>{len(str(total))}}/{total}] {res.status:<16} {res.cell.name}{detail}", file=sys.stderr)
+
+    return show

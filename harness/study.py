@@ -1,0 +1,457 @@
+"""The paper's studies: a grid of runs, then the tables and figures rendered from MLflow.
+
+- ``paper_table``: every registered method × the 8 ML1 tasks (``suite="mujoco"``: the 6 MuJoCo
+  tasks) × seeds 0 1 2 → Table 1, aggregates, learning curves (Figs. 2–5).
+- ``ablation``: MetaCARD with and without L_CARD (variants ``default``, ``no-lcard``) → Fig. 7.
+- ``tsne``: MetaCARD, PEARL, SFC, CCM (those registered) on faucet-close → each finished run's
+  checkpoint is meta-tested again with many trials on 10 test tasks, the posterior means are
+  logged as ``latents_tsne.npz`` and embedded → Fig. 6 with separation scores.
+
+Each study runs its grid (`harness.executors.run_grid`: FINISHED cells are reused, interrupted
+ones resume, a failing cell fails alone), renders what finished into ``reports/out/<study>/``
+and logs those files to one "report" run of the study's experiment (tag ``kind=report``; it
+carries no method/env/seed tags, so ``reports`` skips it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from tempfile import TemporaryDirectory
+from typing import Any
+
+from harness.executors import (
+    CellResult,
+    Outcome,
+    absolute_tracking_uri,
+    make_executor,
+    print_progress,
+    run_grid,
+)
+from harness.grid import DEFAULT_VARIANT, expand
+from harness.registry import method_names
+from harness.suites import ML1_ENVS, MUJOCO_ENVS
+from harness.tracking import default_tracking_uri
+
+STUDY_NAMES = ("paper_table", "ablation", "tsne")
+SUITES = {"ml1": ML1_ENVS, "mujoco": MUJOCO_ENVS}
+ABLATION_VARIANTS = (DEFAULT_VARIANT, "no-lcard")
+TSNE_METHODS = ("metacard", "pearl", "sfc", "ccm")
+TSNE_ENV = "faucet-close"
+TSNE_ARTIFACT = "latents_tsne.npz"
+REPORT_DIR = Path("reports") / "out"
+
+
+@dataclass(frozen=True)
+class StudyOptions:
+    """What ``harness study NAME`` takes; None means the study's default."""
+
+    budget: str = "smoke"
+    seeds: tuple[int, ...] | None = None
+    """Default 0 1 2 (tsne: 0)."""
+    methods: tuple[str, ...] | None = None
+    """Default: paper_table every registered method; ablation metacard; tsne those of `TSNE_METHODS` registered."""
+    envs: tuple[str, ...] | None = None
+    """Default: the suite's tasks (tsne: faucet-close)."""
+    suite: str = "ml1"
+    """paper_table and ablation: "ml1" (8 Meta-World tasks) or "mujoco" (6 tasks)."""
+    workers: int | None = None
+    """Local worker processes (default one per core); excludes ``scheduler``."""
+    scheduler: str | None = None
+    """Dask scheduler address, e.g. ``tcp://host:8786``."""
+    tracking_uri: str | None = None
+    """Default $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db."""
+    experiment: str | None = None
+    """Default paper-table-ml1 / paper-table-mujoco / ablation; tsne: the paper table's (reuses its runs)."""
+    checkpoint_dir: Path = Path("checkpoints")
+    out_dir: Path | None = None
+    """Default reports/out/<study> (paper_table with suite mujoco: reports/out/paper_table-mujoco)."""
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Dotted config overrides for every cell, as ``harness run --set``."""
+    fresh: bool = False
+    """Retrain every cell even if an identical run finished (and recompute t-SNE latents)."""
+    tsne_trials: int = 20
+    """tsne: independent protocol trials per test task, i.e. latent points per task."""
+    tsne_tasks: int = 10
+    """tsne: test tasks embedded (the first ones of the suite's test list)."""
+    bootstrap_reps: int = 2000
+    progress: bool = True
+    """One line per finished cell on stderr."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    study: str
+    methods: tuple[str, ...]
+    envs: tuple[str, ...]
+    seeds: tuple[int, ...]
+    variants: tuple[str, ...]
+    experiment: str
+    out_dir: Path
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    plan: Plan
+    tracking_uri: str
+    executor: str
+    cells: list[CellResult]
+    wall_s: float
+    files: dict[str, Path]
+    report_run_id: str
+    render_errors: list[str]
+    embed_failures: list[Outcome] = field(default_factory=list)
+    separation: dict[str, dict[str, float]] = field(default_factory=dict)
+    """tsne: panel title -> {"silhouette", "probe_accuracy"}."""
+
+    def count(self, *statuses: str) -> int:
+        return sum(c.status in statuses for c in self.cells)
+
+    @property
+    def ok(self) -> bool:
+        return not self.count("failed") and not self.render_errors and not self.embed_failures
+
+
+def make_plan(study: str, opts: StudyOptions) -> Plan:
+    """The grid and destinations of ``study`` under ``opts`` (defaults filled in); no side effects."""
+    if study not in STUDY_NAMES:
+        raise ValueError(f"unknown study {study!r}; valid: {', '.join(STUDY_NAMES)}")
+    if opts.suite not in SUITES:
+        raise ValueError(f"unknown suite {opts.suite!r}; valid: {', '.join(SUITES)}")
+    suite_envs = SUITES[opts.suite]
+    if study == "paper_table":
+        methods, envs, variants = method_names(), suite_envs, (DEFAULT_VARIANT,)
+        experiment = f"paper-table-{opts.suite}"
+        out_name = "paper_table" if opts.suite == "ml1" else f"paper_table-{opts.suite}"
+    elif study == "ablation":
+        methods, envs, variants = ("metacard",), suite_envs, ABLATION_VARIANTS
+        experiment = out_name = "ablation"
+    else:
+        registered = method_names()
+        methods = tuple(m for m in TSNE_METHODS if m in registered)
+        envs, variants, out_name = (TSNE_ENV,), (DEFAULT_VARIANT,), "tsne"
+        # the paper table's experiment of the env's suite: its finished runs are reused
+        experiment = "paper-table-mujoco" if (opts.envs or envs)[0] in MUJOCO_ENVS else "paper-table-ml1"
+    default_seeds = (0,) if study == "tsne" else (0, 1, 2)
+    return Plan(
+        study,
+        tuple(opts.methods or methods),
+        tuple(opts.envs or envs),
+        tuple(default_seeds if opts.seeds is None else opts.seeds),
+        variants,
+        opts.experiment or experiment,
+        opts.out_dir or REPORT_DIR / out_name,
+    )
+
+
+def paper_table(opts: StudyOptions = StudyOptions()) -> StudyResult:
+    return run_study("paper_table", opts)
+
+
+def ablation(opts: StudyOptions = StudyOptions()) -> StudyResult:
+    return run_study("ablation", opts)
+
+
+def tsne(opts: StudyOptions = StudyOptions()) -> StudyResult:
+    return run_study("tsne", opts)
+
+
+def run_study(study: str, opts: StudyOptions) -> StudyResult:
+    """Run (or reuse) the study's grid, render what finished, log the files to the report run.
+
+    Raises for problems of the whole study (bad names or overrides, unreachable store or
+    scheduler) before any cell runs; a failing cell or an unrenderable figure is recorded instead.
+    """
+    from harness.run import RunOptions
+
+    start = time.perf_counter()
+    plan = make_plan(study, opts)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per download otherwise
+    uri = absolute_tracking_uri(opts.tracking_uri or default_tracking_uri())
+    cells = expand(plan.methods, plan.envs, plan.seeds, opts.budget, plan.variants, opts.overrides)
+    executor = make_executor(opts.workers, opts.scheduler)
+    run_opts = RunOptions(uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False)
+    results = run_grid(cells, run_opts, executor, print_progress(len(cells)) if opts.progress else None)
+
+    files, errors = _render_tables(uri, plan, opts)
+    embed_failures: list[Outcome] = []
+    separation: dict[str, dict[str, float]] = {}
+    if study == "tsne":
+        embed_failures = _embed_all(uri, results, opts, executor)
+        for env in plan.envs:
+            try:
+                tsne_files, scores = render_tsne_latents(uri, plan.out_dir, env, results)
+            except ValueError as exc:  # reports' ReportInputError: nothing embedded for this env
+                errors.append(f"t-SNE of {env}: {exc}")
+                continue
+            files.update(tsne_files)
+            separation.update(scores)
+    failures = _write_failures(plan.out_dir, results, embed_failures)
+    if failures is not None:
+        files[failures.name] = failures
+    wall = time.perf_counter() - start
+    report_id = log_report(uri, plan, opts, results, files, wall)
+    return StudyResult(
+        plan, uri, executor.description, results, wall, files, report_id, errors, embed_failures, separation
+    )
+
+
+# ---- rendering ------------------------------------------------------------------------------
+
+
+def _render_tables(uri: str, plan: Plan, opts: StudyOptions) -> tuple[dict[str, Path], list[str]]:
+    from reports.errors import ReportInputError
+    from reports.pipeline import render_all
+
+    try:
+        files = render_all(
+            uri,
+            plan.out_dir,
+            [plan.experiment],
+            budget=opts.budget,
+            methods=plan.methods,
+            envs=plan.envs,
+            reps=opts.bootstrap_reps,
+        )
+    except ReportInputError as exc:
+        return {}, [f"tables: {exc}"]
+    return dict(files), []
+
+
+def _write_failures(out_dir: Path, results: list[CellResult], embed_failures: list[Outcome]) -> Path | None:
+    """Tracebacks of the failed cells and embeddings (the summary shows their first lines only)."""
+    path = out_dir / "failed_cells.txt"
+    failed = [r for r in results if r.failed]
+    if not failed and not embed_failures:
+        path.unlink(missing_ok=True)  # from an earlier run of the study
+        return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    parts = [f"## {r.cell.name} ({r.cell.config.config_hash})\n{r.traceback or r.error}\n" for r in failed]
+    parts += [f"## t-SNE latents of {o.name}\n{o.traceback or o.error}\n" for o in embed_failures]
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path
+
+
+def _report_key(plan: Plan, opts: StudyOptions) -> str:
+    what = {
+        "study": plan.study,
+        "budget": opts.budget,
+        "methods": plan.methods,
+        "envs": plan.envs,
+        "seeds": plan.seeds,
+        "variants": plan.variants,
+        "overrides": {k: str(v) for k, v in sorted(opts.overrides.items())},
+    }
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def log_report(
+    uri: str, plan: Plan, opts: StudyOptions, results: list[CellResult], files: Mapping[str, Path], wall_s: float
+) -> str:
+    """Log ``files`` to the study's report run: the same run for the same study selection, so
+    rerunning a finished study adds no run. Tags describe the study; no benchmark tags."""
+    from mlflow.entities import RunTag
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    experiment_id = client.get_experiment_by_name(plan.experiment).experiment_id  # run_grid created it
+    key = _report_key(plan, opts)
+    found = client.search_runs([experiment_id], f"tags.kind = 'report' and tags.report_key = '{key}'", max_results=1)
+    if found:
+        run_id = found[0].info.run_id
+        client.update_run(run_id, status="RUNNING")
+    else:
+        run_id = client.create_run(experiment_id, run_name=f"report-{plan.study}").info.run_id
+    counts = {s: sum(r.status == s for r in results) for s in ("finished", "resumed-finished", "reused", "failed")}
+    tags = {
+        "kind": "report",
+        "report_key": key,
+        "study": plan.study,
+        "study.budget": opts.budget,
+        "study.methods": " ".join(plan.methods),
+        "study.envs": " ".join(plan.envs),
+        "study.seeds": " ".join(map(str, plan.seeds)),
+        "study.variants": " ".join(plan.variants),
+        "study.overrides": json.dumps(dict(opts.overrides), sort_keys=True, default=str),
+        "study.wall_s": f"{wall_s:.1f}",
+        **{f"study.cells_{status}": str(n) for status, n in counts.items()},
+    }
+    if "table1.md" in files:
+        tags["mlflow.note.content"] = files["table1.md"].read_text(encoding="utf-8")
+    client.log_batch(run_id, tags=[RunTag(k, v[:5000]) for k, v in tags.items()])  # MLflow caps tag values
+    for path in files.values():
+        client.log_artifact(run_id, str(path))
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+# ---- t-SNE latents --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EmbedJob:
+    config: Any
+    """The cell's `RunConfig` (its hash must match the checkpoint's)."""
+    run_id: str
+    tracking_uri: str
+    num_trials: int
+    num_tasks: int
+
+
+def embed_latents(job: EmbedJob) -> str:
+    """Load a finished run's checkpoint artifact, run the meta-test protocol ``num_trials`` times
+    on its first ``num_tasks`` test tasks and log the posterior means as ``latents_tsne.npz``
+    (keys as ``latents.npz``: z [K, Z], task_index [K], split [K]; K = tasks × trials)."""
+    import numpy as np
+    import torch
+    from mlflow.tracking import MlflowClient
+
+    from harness import checkpoint
+    from harness.protocol import evaluate
+    from harness.registry import get_method
+    from harness.suites import make_suite
+    from harness.vec_env import VecMetaEnv
+    from metacard.core.seeding import numpy_stream, torch_stream
+
+    cfg = job.config
+    torch.set_num_threads(cfg.threads)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    client = MlflowClient(job.tracking_uri)
+    with TemporaryDirectory() as tmp:
+        state = checkpoint.load(Path(client.download_artifacts(job.run_id, "checkpoints/checkpoint.pt", tmp)))
+        saved = hashlib.sha256(json.dumps(state["config"], sort_keys=True, default=list).encode()).hexdigest()[:16]
+        if saved != cfg.config_hash:
+            raise ValueError(f"checkpoint of run {job.run_id} holds config {saved}, not {cfg.config_hash}")
+        suite = make_suite(cfg.env, cfg.seed, cfg.suite)
+        tasks = suite.test_tasks[: job.num_tasks]
+        envs = [suite.make_env() for _ in tasks]
+        agent = get_method(cfg.method).build(
+            cfg.algo, envs[0].obs_dim, envs[0].act_dim, torch_stream(cfg.seed, "train")
+        )
+        agent.load_state_dict(state["trainer"]["agent"])
+        vec = VecMetaEnv(envs, cfg.horizon)
+        try:
+            # own streams: the same run always gives the same points, whatever else was evaluated
+            res = evaluate(
+                agent,
+                vec,
+                tasks,
+                replace(cfg.protocol, num_trials=job.num_trials),
+                numpy_stream(cfg.seed, "tsne"),
+                torch_stream(cfg.seed, "tsne_act"),
+            )
+        finally:
+            vec.close()
+        path = Path(tmp) / TSNE_ARTIFACT
+        np.savez(path, z=res.latents, task_index=res.task_index, split=np.full(len(res.task_index), "test"))
+        client.log_artifact(job.run_id, str(path))
+    client.log_batch(job.run_id, tags=_tsne_tags(job))
+    return job.run_id
+
+
+def _tsne_tags(job: EmbedJob) -> list[Any]:
+    from mlflow.entities import RunTag
+
+    return [RunTag("tsne.trials", str(job.num_trials)), RunTag("tsne.tasks", str(job.num_tasks))]
+
+
+def _embed_all(uri: str, results: list[CellResult], opts: StudyOptions, executor: Any) -> list[Outcome]:
+    """Embed every finished cell not embedded yet with these trial/task counts; the failures."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    jobs, names = [], []
+    for res in results:
+        if res.run_id is None:
+            continue
+        job = EmbedJob(res.cell.config, res.run_id, uri, opts.tsne_trials, opts.tsne_tasks)
+        tags = client.get_run(res.run_id).data.tags
+        if not opts.fresh and all(tags.get(t.key) == t.value for t in _tsne_tags(job)):
+            continue  # embedded before with the same counts
+        jobs.append(job)
+        names.append(res.cell.name)
+    if not jobs:
+        return []
+    print(f"t-SNE latents: {len(jobs)} run(s), {opts.tsne_trials} trials × {opts.tsne_tasks} test tasks", flush=True)
+    return [o for o in executor.map(embed_latents, jobs, names) if not o.ok]
+
+
+def render_tsne_latents(
+    uri: str, out_dir: Path, env: str, results: list[CellResult], random_state: int = 0
+) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
+    """Fig. 6 from the ``latents_tsne.npz`` of the study's runs on ``env`` (per method and
+    variant its smallest seed): ``tsne_<env>.png`` and ``tsne_<env>.md``, as
+    ``reports.pipeline.render_tsne`` draws them from ``latents.npz``."""
+    from reports.collect import download_artifact
+    from reports.labels import PAPER_METHOD_ORDER, env_label, method_label, ordered_rows
+    from reports.tsne import Latents, TsnePanel, embed, plot_tsne, separation_scores
+
+    done = [r for r in results if r.run_id is not None and r.cell.env == env]
+    panels, lines, scores = [], [], {}
+    with TemporaryDirectory() as tmp:
+        for method, variant in ordered_rows({(r.cell.method, r.cell.variant) for r in done}, PAPER_METHOD_ORDER):
+            run = min(
+                (r for r in done if (r.cell.method, r.cell.variant) == (method, variant)), key=lambda r: r.cell.seed
+            )
+            path = download_artifact(uri, run.run_id, TSNE_ARTIFACT, Path(tmp) / run.run_id)
+            if path is None:
+                continue
+            latents = Latents.from_npz(path)
+            title = f"{method_label(method, variant)} (seed {run.cell.seed})"
+            scores[title] = separation_scores(latents.z, latents.task_index, random_state)
+            panels.append(TsnePanel(title, embed(latents.z, random_state), latents.task_index, scores[title]))
+            lines.append(
+                f"| {title} | {latents.z.shape[0]} | {len(set(latents.task_index.tolist()))} | "
+                f"{scores[title]['silhouette']:.3f} | {scores[title]['probe_accuracy']:.3f} |"
+            )
+    figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} (test tasks)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png, md = out_dir / f"tsne_{env}.png", out_dir / f"tsne_{env}.md"
+    figure.savefig(png, dpi=150)
+    text = [
+        "| Method | latents | tasks | silhouette | probe accuracy |",
+        "|---|---:|---:|---:|---:|",
+        *lines,
+        "",
+        f"Separation of task identity in the latent space, {env_label(env)} (test tasks, one point per "
+        "protocol trial): silhouette (Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy.",
+    ]
+    md.write_text("\n".join(text) + "\n", encoding="utf-8")
+    return {png.name: png, md.name: md}, scores
+
+
+# ---- summary --------------------------------------------------------------------------------
+
+
+def format_summary(result: StudyResult) -> str:
+    plan = result.plan
+    resumed = result.count("resumed-finished")
+    lines = [
+        f"study {plan.study}: {len(result.cells)} cells in experiment {plan.experiment} of {result.tracking_uri}"
+        f" ({result.executor})",
+        f"  finished {result.count('finished', 'resumed-finished')}"
+        + (f" ({resumed} resumed)" if resumed else "")
+        + f", reused {result.count('reused')}, failed {result.count('failed')}; wall time {result.wall_s:.1f} s",
+    ]
+    failed = [c for c in result.cells if c.failed]
+    if failed or result.embed_failures:
+        lines.append("  failed:")
+        lines += [f"    {c.cell.name}: {c.error}" for c in failed]
+        lines += [f"    t-SNE latents of {o.name}: {o.error}" for o in result.embed_failures]
+        if "failed_cells.txt" in result.files:
+            lines.append(f"  tracebacks: {result.files['failed_cells.txt']}")
+    lines += [f"  render error: {e}" for e in result.render_errors]
+    if result.files:
+        lines.append(f"  files in {plan.out_dir}: {' '.join(sorted(result.files))}")
+    lines.append(f"  report run {result.report_run_id} (tag kind=report)")
+    if "table1.md" in result.files:
+        lines += ["", result.files["table1.md"].read_text(encoding="utf-8").rstrip()]
+    for name in sorted(result.files):
+        if name.startswith("tsne_") and name.endswith(".md"):
+            lines += ["", result.files[name].read_text(encoding="utf-8").rstrip()]
+    return "\n".join(lines)

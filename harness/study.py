@@ -385,44 +385,16 @@ def render_tsne_latents(
     uri: str, out_dir: Path, env: str, results: list[CellResult], random_state: int = 0
 ) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
     """Fig. 6 from the ``latents_tsne.npz`` of the study's runs on ``env`` (per method and
-    variant its smallest seed): ``tsne_<env>.png`` and ``tsne_<env>.md``, as
-    ``reports.pipeline.render_tsne`` draws them from ``latents.npz``."""
-    from reports.collect import download_artifact
-    from reports.labels import PAPER_METHOD_ORDER, env_label, method_label, ordered_rows
-    from reports.tsne import Latents, TsnePanel, embed, plot_tsne, separation_scores
+    variant its smallest seed): ``tsne_<env>.png`` and ``tsne_<env>.md``, with the scores by panel."""
+    from reports.labels import PAPER_METHOD_ORDER, method_label, ordered_rows
+    from reports.pipeline import render_tsne_runs
 
     done = [r for r in results if r.run_id is not None and r.cell.env == env]
-    panels, lines, scores = [], [], {}
-    with TemporaryDirectory() as tmp:
-        for method, variant in ordered_rows({(r.cell.method, r.cell.variant) for r in done}, PAPER_METHOD_ORDER):
-            run = min(
-                (r for r in done if (r.cell.method, r.cell.variant) == (method, variant)), key=lambda r: r.cell.seed
-            )
-            path = download_artifact(uri, run.run_id, TSNE_ARTIFACT, Path(tmp) / run.run_id)
-            if path is None:
-                continue
-            latents = Latents.from_npz(path)
-            title = f"{method_label(method, variant)} (seed {run.cell.seed})"
-            scores[title] = separation_scores(latents.z, latents.task_index, random_state)
-            panels.append(TsnePanel(title, embed(latents.z, random_state), latents.task_index, scores[title]))
-            lines.append(
-                f"| {title} | {latents.z.shape[0]} | {len(set(latents.task_index.tolist()))} | "
-                f"{scores[title]['silhouette']:.3f} | {scores[title]['probe_accuracy']:.3f} |"
-            )
-    figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} (test tasks)")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    png, md = out_dir / f"tsne_{env}.png", out_dir / f"tsne_{env}.md"
-    figure.savefig(png, dpi=150)
-    text = [
-        "| Method | latents | tasks | silhouette | probe accuracy |",
-        "|---|---:|---:|---:|---:|",
-        *lines,
-        "",
-        f"Separation of task identity in the latent space, {env_label(env)} (test tasks, one point per "
-        "protocol trial): silhouette (Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy.",
-    ]
-    md.write_text("\n".join(text) + "\n", encoding="utf-8")
-    return {png.name: png, md.name: md}, scores
+    runs = []
+    for method, variant in ordered_rows({(r.cell.method, r.cell.variant) for r in done}, PAPER_METHOD_ORDER):
+        run = min((r for r in done if (r.cell.method, r.cell.variant) == (method, variant)), key=lambda r: r.cell.seed)
+        runs.append((f"{method_label(method, variant)} (seed {run.cell.seed})", run.run_id))
+    return render_tsne_runs(uri, out_dir, env, runs, TSNE_ARTIFACT, "test", random_state)
 
 
 # ---- summary --------------------------------------------------------------------------------

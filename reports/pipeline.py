@@ -139,18 +139,38 @@ def render_tsne(
     runs = _selected_runs(tracking_uri, experiment_names, include_unfinished, budget, methods, [env])
     runs = runs[runs["variant"] == variant]
     require_unique_cells(runs)
-    panels, lines, skipped = [], [], []
+    chosen_runs, skipped = [], []
+    for method in ordered(runs["method"], method_order):
+        method_runs = runs[runs["method"] == method]
+        chosen = method_runs[method_runs["seed"] == (method_runs["seed"].min() if seed is None else seed)]
+        if chosen.empty:
+            skipped.append(f"{method_label(method, variant)}: no run of seed {seed}")
+            continue
+        run = chosen.iloc[0]
+        chosen_runs.append((f"{method_label(method, variant)} (seed {run['seed']})", run["run_id"]))
+    files, _ = render_tsne_runs(tracking_uri, out_dir, env, chosen_runs, "latents.npz", split, random_state, skipped)
+    return files
+
+
+def render_tsne_runs(
+    tracking_uri: str,
+    out_dir: Path,
+    env: str,
+    runs: Sequence[tuple[str, str]],
+    artifact: str = "latents.npz",
+    split: str = "test",
+    random_state: int = 0,
+    skipped: Sequence[str] = (),
+) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
+    """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``):
+    writes ``tsne_<env>.png`` and ``tsne_<env>.md`` and returns the files and the separation scores by title."""
+    panels, lines, scores, skipped = [], [], {}, list(skipped)
     with TemporaryDirectory() as tmp:
-        for method in ordered(runs["method"], method_order):
-            method_runs = runs[runs["method"] == method]
-            chosen = method_runs[method_runs["seed"] == (method_runs["seed"].min() if seed is None else seed)]
-            if chosen.empty:
-                skipped.append(f"{method_label(method, variant)}: no run of seed {seed}")
-                continue
-            run = chosen.iloc[0]
-            path = download_artifact(tracking_uri, run["run_id"], "latents.npz", Path(tmp) / run["run_id"])
+        for title, run_id in runs:
+            path = download_artifact(tracking_uri, run_id, artifact, Path(tmp) / run_id)
             if path is None:
-                skipped.append(f"{method_label(method, variant)}: run {run['run_id']} has no latents.npz")
+                label = title.rsplit(" (seed", 1)[0]
+                skipped.append(f"{label}: run {run_id} has no {artifact}")
                 continue
             latents = Latents.from_npz(path).select(None if split == "all" else split)
             labels = (
@@ -158,15 +178,14 @@ def render_tsne(
                 if split == "all"
                 else latents.task_index
             )
-            scores = separation_scores(latents.z, labels, random_state)
-            title = f"{method_label(method, variant)} (seed {run['seed']})"
-            panels.append(TsnePanel(title, embed(latents.z, random_state), labels, scores))
+            scores[title] = separation_scores(latents.z, labels, random_state)
+            panels.append(TsnePanel(title, embed(latents.z, random_state), labels, scores[title]))
             lines.append(
                 f"| {title} | {latents.z.shape[0]} | {np.unique(labels).size} | "
-                f"{scores['silhouette']:.3f} | {scores['probe_accuracy']:.3f} |"
+                f"{scores[title]['silhouette']:.3f} | {scores[title]['probe_accuracy']:.3f} |"
             )
     if not panels:
-        raise ReportInputError(f"no latents.npz to draw for {env}: " + "; ".join(skipped))
+        raise ReportInputError(f"no {artifact} to draw for {env}: " + "; ".join(skipped))
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"tsne_{env}"
     plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} ({split} tasks)").savefig(
@@ -181,7 +200,8 @@ def render_tsne(
         "(Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy.",
         *(f"- skipped {line}" for line in skipped),
     ]
-    return {
+    files = {
         f"{stem}.png": out_dir / f"{stem}.png",
         f"{stem}.md": _write(out_dir / f"{stem}.md", "\n".join(markdown) + "\n"),
     }
+    return files, scores

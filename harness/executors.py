@@ -321,14 +321,7 @@ def _run_cell(job: tuple[Any, RunOptions]) -> RunOutcome:
     from harness.run import run
 
     config, opts = job
-    dispatched_ms = int(time.time() * 1000)
-    out = run(config, opts)
-    if out.status == "finished":  # harness.run does not say whether it continued an interrupted run
-        from mlflow.tracking import MlflowClient
-
-        if MlflowClient(opts.tracking_uri).get_run(out.run_id).info.start_time < dispatched_ms:
-            out = replace(out, status="resumed-finished")
-    return out
+    return run(config, opts)
 
 
 def run_grid(

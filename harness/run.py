@@ -109,7 +109,7 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
         trainer.close()
     tracker.log_artifact(ckpt_path, "checkpoints")
     tracker.finish("FINISHED")
-    return RunOutcome(tracker.run_id, "finished", metrics)
+    return RunOutcome(tracker.run_id, "finished" if state is None else "resumed-finished", metrics)
 
 
 def _train(cfg: RunConfig, opts: RunOptions, trainer: Trainer, tracker: Tracker, ckpt_path: Path) -> dict[str, float]:

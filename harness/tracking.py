@@ -75,8 +75,11 @@ class Tracker:
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
         exp = self.client.get_experiment_by_name(experiment)
-        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(
-            experiment, artifact_location=_artifact_location(uri, experiment))
+        self.experiment_id = (
+            exp.experiment_id
+            if exp
+            else self.client.create_experiment(experiment, artifact_location=_artifact_location(uri, experiment))
+        )
         self.run_id: str | None = None
         self._logged_until = -1
 

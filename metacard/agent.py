@@ -1,0 +1,234 @@
+"""MetaCARD (Wang, Li, Zhang, Wang, AAAI 2024) on the shared contract.
+
+Paper: ../shared/seeds/000_1d3090884bfc863e.txt (Eqs. 2–15, Algorithm 1); every open choice
+is documented in docs/methods/metacard.md. Acting is PEARL's (`SetEncoderAgent`); the value
+side is `ContextAwareCritic` (Q = ψᵀw) and the losses are `metacard.losses`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from metacard.config import MetaCARDConfig
+from metacard.core.acting import SetEncoderAgent
+from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
+from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
+from metacard.core.nets import TanhGaussianPolicy
+from metacard.core.sac import repeat_per_task, soft_update, temperature_loss
+from metacard.core.types import TrainBatch
+from metacard.critic import ContextAwareCritic
+from metacard.losses import (
+    actor_loss,
+    auxiliary_loss,
+    card_loss,
+    critic_loss,
+    csf_target,
+    dynamics_loss,
+    encoder_loss,
+    min_q,
+    q_target,
+    q_values,
+    reward_loss,
+    reward_q_target,
+)
+
+
+@dataclass(frozen=True)
+class MetaCARDLosses:
+    """Every loss of one gradient step, before any backward pass (scalars)."""
+
+    r: Tensor  # Eq. 5
+    aux: Tensor  # Eq. 8 (0 without phi_uses_z)
+    dynamics: Tensor  # Eq. 9: trains φ, w, f, h
+    critic: Tensor  # Eq. 11: trains ψ
+    actor: Tensor  # Eq. 13: trains π
+    temperature: Tensor  # SAC v2 entropy tuning: trains log α_SAC
+    card: Tensor  # Eq. 14
+    kl: Tensor  # α Σ_tasks KL(q(z|c) ‖ N(0, I))
+    encoder: Tensor  # Eq. 15: −log p(Q) + α KL + β L_CARD, trains the encoder only
+    log_p_q: Tensor  # −log p(Q) of Eq. 15: a Q-space Bellman error with z kept (see encoder_critic_target)
+    q_mean: Tensor
+    log_pi_mean: Tensor
+
+
+class MetaCARDAgent(SetEncoderAgent):
+    def __init__(self, cfg: MetaCARDConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
+        self.cfg = cfg
+        self.latent_dim = cfg.encoder.latent_dim
+        self.data_spec = cfg.data.spec()
+        self.use_next_obs = cfg.encoder.use_next_obs
+        self.generator = generator
+        z, h = cfg.encoder.latent_dim, cfg.net.hidden
+        self.encoder = ProductOfGaussiansEncoder(
+            context_dim(obs_dim, act_dim, self.use_next_obs), z, cfg.encoder.hidden, cfg.encoder.information_bottleneck
+        )
+        self.policy = TanhGaussianPolicy(obs_dim + z, h, act_dim)
+        self.critic = ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)), requires_grad=cfg.learn_temperature)
+        self.target_entropy = -float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
+        # one Adam over every trained group (Adam is per-parameter, so this equals one optimiser per
+        # network) with the fused kernel (~3x faster on CPU); ψ̄ only moves by Polyak averaging
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": params, "lr": cfg.temperature_lr if name == "temperature" else cfg.net.lr, "name": name}
+                for name, params in self.param_groups().items()
+                if name != "psi_target" and (name != "temperature" or cfg.learn_temperature)
+            ],
+            fused=True,
+        )
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters by the paper's names: encoder g, policy π, φ, w, f, h, ψ, ψ̄ and log α_SAC."""
+        groups = {"encoder": list(self.encoder.parameters()), "policy": list(self.policy.parameters())}
+        groups.update({name: list(m.parameters()) for name, m in self.critic.groups().items()})
+        groups["temperature"] = [self.log_alpha]
+        return groups
+
+    @property
+    def temperature(self) -> Tensor:
+        return self.log_alpha.detach().exp()
+
+    def losses(self, batch: TrainBatch) -> MetaCARDLosses:
+        """All losses on one batch with one z per task (Alg. 1 line 9); nothing is stepped."""
+        cfg, sac, critic = self.cfg, self.cfg.sac, self.critic
+        n = self.data_spec.batch_size
+        belief, z_task = self.encode(batch.context)  # [T, Z], reparameterised
+        rl = batch.rl.flat()  # [T*B, *]
+        z = repeat_per_task(z_task, n)  # [T*B, Z]
+        z_bar = z.detach()  # the paper's z̄
+        w = repeat_per_task(critic.reward_weights(z_task), n)  # w(z) [T*B, D], computed once per task
+        w_bar = w.detach()  # w(z̄) as a fixed weight vector in targets and the actor's Q
+
+        # Eqs. 5–9: reward weights and features
+        if critic.phi_uses_z:
+            phi_obs, phi_next = critic.state_features(torch.cat([rl.obs, rl.next_obs]), torch.cat([z, z])).chunk(2)
+            phi_next_pred = critic.predict_next_features(phi_obs, rl.act)
+            l_aux = auxiliary_loss(phi_next_pred, phi_next, critic.predict_action(phi_obs, phi_next), rl.act)
+        else:  # the paper's φ(s, a, s') for reward-only families, trained by L_r alone
+            phi_next = critic.transition_features(rl.obs, rl.act, rl.next_obs)
+            l_aux = torch.zeros(())
+        l_r = reward_loss(phi_next, w, sac.reward_scale * rl.rew)  # r is the scaled reward throughout
+        l_dyn = dynamics_loss(l_r, l_aux, cfg.lam)
+
+        # Eq. 10: the CSF target, a' ~ π(s', z̄), target ψ̄; no gradient reaches anything
+        alpha = self.temperature
+        with torch.no_grad():
+            pi_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generator=self.generator)
+            psi_next = critic.target_psi(rl.next_obs, pi_next.action, z_bar)  # [2, T*B, D]
+            psi_hat = csf_target(phi_next.detach(), rl.terminated, psi_next, w_bar, sac.discount)
+            soft = (1.0 - rl.terminated) * sac.discount * alpha * pi_next.log_prob if cfg.entropy_backup else None
+            y = q_target(psi_hat, w_bar, soft)  # [T*B, 1]
+            y_r = reward_q_target(sac.reward_scale * rl.rew, rl.terminated, psi_next, w_bar, sac.discount)
+
+        # Eq. 11: z (not z̄) inside ψ_j(s, a, z)ᵀ w(z), so a Bellman error of this Q can train g_η
+        psi = critic.psi(rl.obs, rl.act, z)  # [2, T*B, D]
+        q_pred = q_values(psi, w)
+        l_critic = critic_loss(q_pred, y)
+        # −log p(Q) of Eq. 15: Eq. 11's target holds no reward beyond the model's own φᵀw(z̄), so the
+        # default ("reward") scores Q against the observed reward, as PEARL's log p(Q) does
+        l_q = critic_loss(q_pred, y_r) if cfg.encoder_critic_target == "reward" else l_critic
+        l_card = card_loss(l_r, psi, psi_hat)  # Eq. 14
+
+        # Eqs. 12–13: the actor sees z̄ and Q = min_j ψ_j(s, ã, z̄)ᵀ w(z̄)
+        pi = self.policy(torch.cat([rl.obs, z_bar], -1), generator=self.generator)
+        q_new = min_q(critic.psi(rl.obs, pi.action, z_bar), w_bar)
+        l_actor = actor_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
+        l_temp = (
+            temperature_loss(self.log_alpha, pi.log_prob, self.target_entropy)
+            if cfg.learn_temperature
+            else torch.zeros(())
+        )
+
+        # Eq. 15
+        kl_per_task = belief.kl_to_standard_normal() if cfg.encoder.information_bottleneck else torch.zeros(len(z_task))
+        kl = cfg.encoder.kl_weight * kl_per_task.sum()
+        l_enc = encoder_loss(l_q, kl_per_task, l_card, cfg.encoder.kl_weight, cfg.beta)
+        return MetaCARDLosses(
+            r=l_r,
+            aux=l_aux,
+            dynamics=l_dyn,
+            critic=l_critic,
+            actor=l_actor,
+            temperature=l_temp,
+            card=l_card,
+            kl=kl,
+            encoder=l_enc,
+            log_p_q=l_q,
+            q_mean=q_pred.mean().detach(),
+            log_pi_mean=pi.log_prob.mean().detach(),
+        )
+
+    def update(self, batch: TrainBatch) -> dict[str, float]:
+        """One gradient step, Algorithm 1 lines 9–14. Every loss is computed on the same z and the
+        same parameters, each is back-propagated into its own networks only, then all step."""
+        losses = self.losses(batch)  # line 9: z ~ g_η(z | c), and every loss below on it
+        self.optimizer.zero_grad(set_to_none=True)
+        self._backward(losses.dynamics, "phi", "w", "forward", "inverse")  # lines 10–11 (w: ∇L_r only)
+        self._backward(losses.critic, "psi")  # line 12
+        self._backward(losses.actor + losses.temperature, "policy", "temperature")  # line 13 (disjoint)
+        self._backward(losses.encoder, "encoder")  # line 14
+        self.optimizer.step()
+        soft_update(self.critic.psi_target, self.critic.psi_net, self.cfg.sac.tau)  # footnote 1
+        return {
+            "loss/r": losses.r.item(),
+            "loss/aux": losses.aux.item(),
+            "loss/dynamics": losses.dynamics.item(),
+            "loss/critic": losses.critic.item(),
+            "loss/actor": losses.actor.item(),
+            "loss/card": losses.card.item(),
+            "loss/kl": losses.kl.item(),
+            "loss/encoder": losses.encoder.item(),
+            "loss/log_p_q": losses.log_p_q.item(),
+            "loss/temperature": losses.temperature.item(),
+            "alpha": self.temperature.item(),
+            "q_mean": losses.q_mean.item(),
+            "log_pi_mean": losses.log_pi_mean.item(),
+        }
+
+    def _backward(self, loss: Tensor, *names: str) -> None:
+        """Accumulate ∇loss into the named groups only (absent ones, f and h without φ(s, z), are skipped)."""
+        groups = self.param_groups()
+        params = [p for n in names if n in groups for p in groups[n] if p.requires_grad]
+        if loss.requires_grad and params:
+            loss.backward(inputs=params, retain_graph=True)  # the four losses share one graph
+
+    def state_dict(self) -> dict[str, Any]:
+        nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "critic")}
+        return {
+            "nets": nets,
+            "log_alpha": self.log_alpha.detach().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for n, s in state["nets"].items():
+            getattr(self, n).load_state_dict(s)
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        # Adam adopts same-dtype state tensors as they are: copy so two agents never share moments
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self.generator.set_state(state["generator"])
+
+
+def for_task_family(cfg: MetaCARDConfig, changes: TaskChanges) -> MetaCARDConfig:
+    """Reward-only families use the paper's φ(s, a, s') without z (after Eq. 9); dynamics
+    changes need φ(s', z) and the forward/inverse models. s' is always in the context (Eq. 2)."""
+    return dataclasses.replace(cfg, phi_uses_z=False) if changes == "reward" else cfg
+
+
+METHOD = MethodSpec(
+    name="metacard",
+    config_cls=MetaCARDConfig,
+    build=MetaCARDAgent,
+    variants={"default": {}, "no-lcard": {"beta": 0.0}},
+    budget_overrides=SAC_FAMILY_BUDGETS,
+    for_task_family=for_task_family,
+)

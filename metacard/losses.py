@@ -1,0 +1,100 @@
+"""MetaCARD's losses as pure functions of tensors (no networks, no optimisers).
+
+Shapes: B transitions (T*B flattened in the agent), H critic heads, D = feature_dim,
+A = action dim. Expectations over the replay batch are means over B; vector errors
+|x| are L1 norms over the last axis; per-head losses are summed over the heads.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torch import Tensor
+
+from metacard.core.nets import PolicyOutput
+from metacard.core.sac import policy_loss
+
+
+# Eq. 5
+def reward_loss(phi_next: Tensor, w: Tensor, rew: Tensor) -> Tensor:
+    """L_r = E[½ (r − φ(s', z)ᵀ w(z))²]; phi_next, w [B, D], rew [B, 1]."""
+    return 0.5 * (rew - (phi_next * w).sum(-1, keepdim=True)).pow(2).mean()
+
+
+# Eq. 8
+def auxiliary_loss(phi_next_pred: Tensor, phi_next: Tensor, act_pred: Tensor, act: Tensor) -> Tensor:
+    """L_aux = E[|φ̂(s', z) − φ(s', z)|₁ + |â − a|₁]; features [B, D], actions [B, A]."""
+    return ((phi_next_pred - phi_next).abs().sum(-1) + (act_pred - act).abs().sum(-1)).mean()
+
+
+# Eq. 9
+def dynamics_loss(l_r: Tensor, l_aux: Tensor, lam: float) -> Tensor:
+    """L_dynamics = L_r + λ L_aux."""
+    return l_r + lam * l_aux
+
+
+# Eq. 12 (before the min)
+def q_values(psi: Tensor, w: Tensor) -> Tensor:
+    """Q_j = ψ_jᵀ w [H, B, 1] from psi [H, B, D] and w [B, D]."""
+    return (psi * w).sum(-1, keepdim=True)
+
+
+# Eq. 12
+def min_q(psi: Tensor, w: Tensor) -> Tensor:
+    """Q = min_j ψ_jᵀ w [B, 1]."""
+    return functools.reduce(torch.minimum, q_values(psi, w).unbind(0))  # cheaper backward than .min(dim=0)
+
+
+# Eq. 10
+def csf_target(phi_next: Tensor, terminated: Tensor, psi_next: Tensor, w_bar: Tensor, discount: float) -> Tensor:
+    """ψ̂ = φ(s', z̄) + (1 − d)·γ·ψ̄_j*(s', a', z̄) [B, D], with j* = argmin_j ψ̄_jᵀ w(z̄).
+
+    phi_next [B, D], terminated [B, 1], psi_next [H, B, D] (target heads at a' ~ π(s', z̄)),
+    w_bar [B, D]. Taking the head whose Q is smallest makes ψ̂ᵀw SAC's clipped double-Q target.
+    """
+    j = q_values(psi_next, w_bar).squeeze(-1).argmin(dim=0)  # [B]
+    chosen = psi_next[j, torch.arange(psi_next.shape[1])]  # [B, D]
+    return phi_next + (1.0 - terminated) * discount * chosen
+
+
+# Eq. 11 (target)
+def q_target(psi_hat: Tensor, w_bar: Tensor, entropy_term: Tensor | None = None) -> Tensor:
+    """y = ψ̂ᵀ w(z̄) [B, 1], minus the optional soft-backup term γ(1 − d)α log π(a'|s') [B, 1]."""
+    y = (psi_hat * w_bar).sum(-1, keepdim=True)
+    return y if entropy_term is None else y - entropy_term
+
+
+# Eq. 11
+def critic_loss(q_pred: Tensor, y: Tensor) -> Tensor:
+    """L_critic = Σ_j E[½ (ψ_j(s, a, z)ᵀ w(z) − y)²]; q_pred [H, B, 1], y [B, 1] (no gradient)."""
+    return 0.5 * (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+
+
+# Eq. 13
+def actor_loss(pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mean_reg: float, std_reg: float) -> Tensor:
+    """L_actor = E[α log π(ã|s, z̄) − Q(s, ã, z̄)] (the KL of Eq. 13 up to log Z), plus rlkit's regularisers."""
+    return policy_loss(pi, q_new, temperature, mean_reg, std_reg)
+
+
+# Eq. 14
+def card_loss(l_r: Tensor, psi: Tensor, psi_hat: Tensor) -> Tensor:
+    """L_CARD = L_r + Σ_j E[|ψ_j(s, a, z) − ψ̂(s, a, z̄)|₁]; psi [H, B, D], psi_hat [B, D] (no gradient)."""
+    return l_r + (psi - psi_hat).abs().sum(-1).mean(-1).sum()
+
+
+# Eq. 15 (log p(Q), "reward" reading)
+def reward_q_target(rew: Tensor, terminated: Tensor, psi_next: Tensor, w_bar: Tensor, discount: float) -> Tensor:
+    """y_r = r + (1 − d)·γ·min_j ψ̄_j(s', a', z̄)ᵀ w(z̄) [B, 1]: PEARL's Bellman target for MetaCARD's Q = ψᵀw.
+
+    rew [B, 1] (scaled), terminated [B, 1], psi_next [H, B, D], w_bar [B, D].
+    """
+    return rew + (1.0 - terminated) * discount * min_q(psi_next, w_bar)
+
+
+# Eq. 15 (minimised)
+def encoder_loss(l_q: Tensor, kl_per_task: Tensor, l_card: Tensor, alpha: float, beta: float) -> Tensor:
+    """L_encoder = −log p(Q) + α Σ_tasks KL(q(z|c) ‖ N(0, I)) + β L_CARD; l_q is the Q-space Bellman error
+    standing for −log p(Q), kl_per_task [T]. β = 0 leaves L_CARD out of the graph (the Fig. 7 ablation)."""
+    loss = l_q + alpha * kl_per_task.sum()
+    return loss + beta * l_card if beta > 0 else loss

@@ -1,0 +1,35 @@
+"""MetaCARD learns to infer the task on the toy point robots within a few CPU minutes, and
+training is bit-for-bit reproducible from the seed."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.learning import adapted_vs_prior
+
+
+@pytest.mark.learning
+def test_metacard_adapted_return_beats_prior_only_return_on_point_robot() -> None:
+    # reward-only family, so φ(s, a, s') without z; 40 iterations x 150 gradient steps (~110 CPU s).
+    # measured at seed 0: adapted ≈ -10.4, prior-only ≈ -18.2 (returns of 20-step episodes)
+    res = adapted_vs_prior("metacard", "point-robot", {"schedule.num_train_steps_per_itr": 150})
+    assert res.adapted_return > res.prior_return + 3.0, res
+
+
+@pytest.mark.learning
+def test_metacard_adapted_return_beats_prior_only_return_on_point_robot_wind() -> None:
+    # dynamics family, so φ(s', z) with the forward and inverse models; 20 iterations x 250 steps (~110 CPU s).
+    # The goal is fixed and a closed-loop policy copes with most of the wind, so knowing it is worth
+    # little: scripted controllers with and without the wind score -5.28 and -5.66 on the test tasks.
+    # measured at seed 0: adapted ≈ -6.90, prior-only ≈ -7.49 (at 10/30/40 iterations: gaps 1.6/0.7/0.4)
+    res = adapted_vs_prior("metacard", "point-robot-wind", {"schedule.num_iterations": 20})
+    assert res.adapted_return > res.prior_return + 0.2, res
+
+
+def test_two_trainings_with_one_seed_give_identical_returns() -> None:
+    short = {"schedule.num_iterations": 2, "schedule.num_train_steps_per_itr": 5}
+    first = adapted_vs_prior("metacard", "point-robot-wind", short)
+    second = adapted_vs_prior("metacard", "point-robot-wind", short)
+    assert (first.adapted_return, first.prior_return) == (second.adapted_return, second.prior_return)
+    other_seed = adapted_vs_prior("metacard", "point-robot-wind", short, seed=1)
+    assert other_seed.adapted_return != first.adapted_return  # the numbers do depend on the seed

@@ -1,0 +1,139 @@
+"""MetaCARD's loss functions against numbers worked out by hand on tiny tensors (Eqs. 5–15)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from metacard.core.nets import PolicyOutput
+from metacard.critic import ContextAwareCritic
+from metacard.losses import (
+    actor_loss,
+    auxiliary_loss,
+    card_loss,
+    critic_loss,
+    csf_target,
+    dynamics_loss,
+    encoder_loss,
+    min_q,
+    q_target,
+    q_values,
+    reward_loss,
+    reward_q_target,
+)
+
+
+def t(x: object) -> torch.Tensor:
+    return torch.tensor(x, dtype=torch.float32)
+
+
+PHI_NEXT = t([[1.0, 2.0], [0.0, 1.0]])  # [B=2, D=2]
+W = t([[0.5, -1.0], [2.0, 3.0]])
+REW = t([[1.0], [2.0]])
+# target heads [H=2, B=2, D=2]: Q at w_bar below is (4, 1) for head 0 and (2, 2) for head 1,
+# so row 0 bootstraps from head 1 and row 1 from head 0
+PSI_NEXT = t([[[2.0, 2.0], [1.0, 0.0]], [[1.0, 1.0], [0.0, -2.0]]])
+W_BAR = t([[1.0, 1.0], [1.0, -1.0]])
+TERMINATED = t([[0.0], [1.0]])
+
+
+def test_reward_loss_is_half_squared_error_of_phi_dot_w_eq5() -> None:
+    # φᵀw = (-1.5, 3); residuals (2.5, -1); ½(6.25 + 1) / 2
+    assert reward_loss(PHI_NEXT, W, REW).item() == pytest.approx(1.8125)
+
+
+def test_auxiliary_loss_is_l1_forward_plus_l1_inverse_error_eq8() -> None:
+    phi_pred = t([[1.0, 0.0], [2.0, 2.0]])
+    phi_next = t([[0.0, 0.0], [1.0, 4.0]])
+    act_pred = t([[0.5], [-0.5]])
+    act = t([[0.0], [0.5]])
+    # row 0: |1| + |0| + |0.5| = 1.5; row 1: |1| + |-2| + |-1| = 4
+    assert auxiliary_loss(phi_pred, phi_next, act_pred, act).item() == pytest.approx(2.75)
+
+
+def test_dynamics_loss_adds_lambda_times_auxiliary_eq9() -> None:
+    assert dynamics_loss(t(1.8125), t(2.75), 0.5).item() == pytest.approx(3.1875)
+    assert dynamics_loss(t(1.8125), t(2.75), 0.0).item() == pytest.approx(1.8125)
+
+
+def test_q_is_psi_dot_w_and_the_min_over_heads_eq12() -> None:
+    psi = t([[[1.0, 2.0]], [[3.0, -1.0]]])  # [H=2, B=1, D=2]
+    w = t([[2.0, 1.0]])
+    assert q_values(psi, w).flatten().tolist() == [4.0, 5.0]
+    assert min_q(psi, w).flatten().tolist() == [4.0]
+
+
+def test_csf_target_bootstraps_from_the_lower_q_head_and_stops_at_terminals_eq10() -> None:
+    phi = t([[1.0, 0.0], [0.0, 1.0]])
+    psi_hat = csf_target(phi, TERMINATED, PSI_NEXT, W_BAR, discount=0.5)
+    # row 0: [1, 0] + 0.5 * head1 [1, 1]; row 1 is terminal: φ only
+    assert psi_hat.tolist() == [[1.5, 0.5], [0.0, 1.0]]
+
+
+def test_q_target_is_csf_target_dot_w_bar_minus_the_optional_entropy_term_eq11() -> None:
+    psi_hat = t([[1.5, 0.5], [0.0, 1.0]])
+    assert q_target(psi_hat, W_BAR).flatten().tolist() == [2.0, -1.0]
+    assert q_target(psi_hat, W_BAR, t([[0.25], [0.0]])).flatten().tolist() == [1.75, -1.0]
+
+
+def test_reward_q_target_uses_observed_reward_and_min_head_eq15() -> None:
+    # min_j ψ̄_jᵀw̄ = (2, 1); row 0: 1 + 0.5 * 2; row 1 terminal: 2
+    y = reward_q_target(REW, TERMINATED, PSI_NEXT, W_BAR, discount=0.5)
+    assert y.flatten().tolist() == [2.0, 2.0]
+
+
+def test_critic_loss_sums_half_mse_over_heads_eq11() -> None:
+    q_pred = t([[[1.0], [0.0]], [[3.0], [-1.0]]])
+    y = t([[2.0], [-1.0]])
+    # head 0: ½(1 + 1)/2 = 0.5; head 1: ½(1 + 0)/2 = 0.25
+    assert critic_loss(q_pred, y).item() == pytest.approx(0.75)
+
+
+def test_card_loss_adds_reward_loss_and_l1_csf_error_per_head_eq14() -> None:
+    psi = t([[[1.0, 1.0], [0.0, 0.0]], [[2.0, 0.0], [0.0, 2.0]]])
+    psi_hat = t([[1.5, 0.5], [0.0, 1.0]])
+    # every row of both heads is 1 away in L1: 1.8125 + 1 + 1
+    assert card_loss(t(1.8125), psi, psi_hat).item() == pytest.approx(3.8125)
+
+
+def test_encoder_loss_weights_kl_sum_by_alpha_and_card_by_beta_eq15() -> None:
+    kl = t([1.0, 3.0])
+    assert encoder_loss(t(0.75), kl, t(3.8125), alpha=0.1, beta=0.01).item() == pytest.approx(1.188125)
+    card = t(3.8125).requires_grad_()
+    no_card = encoder_loss(t(0.75), kl, card, alpha=0.1, beta=0.0)
+    assert no_card.item() == pytest.approx(1.15)
+    assert not no_card.requires_grad  # β = 0: L_CARD is not in the graph at all
+
+
+def test_actor_loss_is_entropy_regularised_negative_q_plus_rlkit_regularisers_eq13() -> None:
+    pi = PolicyOutput(
+        action=t([[0.0], [0.0]]), log_prob=t([[-1.0], [0.5]]), mean=t([[1.0], [0.0]]), log_std=t([[0.0], [-1.0]])
+    )
+    # α log π − Q = (-2.5, -0.75) -> -1.625; 0.1 * mean(μ²) = 0.05; 0.2 * mean(log σ²) = 0.1
+    assert actor_loss(pi, t([[2.0], [1.0]]), 0.5, 0.1, 0.2).item() == pytest.approx(-1.475)
+
+
+@pytest.fixture(params=[True, False], ids=["phi(s,z)", "phi(s,a,s')"])
+def critic(request: pytest.FixtureRequest) -> ContextAwareCritic:
+    torch.manual_seed(0)
+    return ContextAwareCritic(obs_dim=3, act_dim=2, latent_dim=4, feature_dim=6, hidden=(8,), phi_uses_z=request.param)
+
+
+def test_critic_q_equals_psi_dot_reward_weights(critic: ContextAwareCritic) -> None:
+    g = torch.Generator().manual_seed(1)
+    obs, act, z = torch.randn(5, 3, generator=g), torch.randn(5, 2, generator=g), torch.randn(5, 4, generator=g)
+    psi, w = critic.psi(obs, act, z), critic.reward_weights(z)
+    assert psi.shape == (2, 5, 6) and w.shape == (5, 6)
+    q = critic.q(obs, act, z)
+    assert q.shape == (2, 5, 1)
+    torch.testing.assert_close(q, (psi * w).sum(-1, keepdim=True))
+
+
+def test_scaling_reward_weights_by_c_scales_q_by_c(critic: ContextAwareCritic) -> None:
+    g = torch.Generator().manual_seed(2)
+    obs, act, z = torch.randn(5, 3, generator=g), torch.randn(5, 2, generator=g), torch.randn(5, 4, generator=g)
+    q = critic.q(obs, act, z)
+    with torch.no_grad():  # w's output layer is linear: scaling it scales w(z) by c
+        critic.w.last.weight.mul_(-3.0)
+        critic.w.last.bias.mul_(-3.0)
+    torch.testing.assert_close(critic.q(obs, act, z), -3.0 * q)

@@ -141,7 +141,7 @@ class PEARLAgent(SetEncoderAgent):
         for n, s in state["nets"].items():
             getattr(self, n).load_state_dict(s)
         for n, s in state["optimizers"].items():
-            self.optimizers[n].load_state_dict(s)
+            self.optimizers[n].load_state_dict(copy.deepcopy(s))  # Adam would alias the source's moment tensors
         self.generator.set_state(state["generator"])
 
 

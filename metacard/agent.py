@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,7 +20,7 @@ from metacard.core.acting import SetEncoderAgent
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
 from metacard.core.nets import TanhGaussianPolicy
-from metacard.core.sac import repeat_per_task, soft_update, temperature_loss
+from metacard.core.sac import Temperature, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
 from metacard.critic import ContextAwareCritic
 from metacard.losses import (
@@ -71,15 +70,17 @@ class MetaCARDAgent(SetEncoderAgent):
         )
         self.policy = TanhGaussianPolicy(obs_dim + z, h, act_dim)
         self.critic = ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z)
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)), requires_grad=cfg.learn_temperature)
-        self.target_entropy = -float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
+        sac = cfg.sac
+        target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
+        self._temperature = Temperature(sac.init_temperature, sac.learn_temperature, target_entropy)
+        self.log_alpha = self._temperature.log_alpha
         # one Adam over every trained group (Adam is per-parameter, so this equals one optimiser per
         # network) with the fused kernel (~3x faster on CPU); ψ̄ only moves by Polyak averaging
         self.optimizer = torch.optim.Adam(
             [
-                {"params": params, "lr": cfg.temperature_lr if name == "temperature" else cfg.net.lr, "name": name}
+                {"params": params, "lr": cfg.sac.temperature_lr if name == "temperature" else cfg.net.lr, "name": name}
                 for name, params in self.param_groups().items()
-                if name != "psi_target" and (name != "temperature" or cfg.learn_temperature)
+                if name != "psi_target" and (name != "temperature" or cfg.sac.learn_temperature)
             ],
             fused=True,
         )
@@ -93,7 +94,7 @@ class MetaCARDAgent(SetEncoderAgent):
 
     @property
     def temperature(self) -> Tensor:
-        return self.log_alpha.detach().exp()
+        return self._temperature.value
 
     def losses(self, batch: TrainBatch) -> MetaCARDLosses:
         """All losses on one batch with one z per task (Alg. 1 line 9); nothing is stepped."""
@@ -140,11 +141,7 @@ class MetaCARDAgent(SetEncoderAgent):
         pi = self.policy(torch.cat([rl.obs, z_bar], -1), generator=self.generator)
         q_new = min_q(critic.psi(rl.obs, pi.action, z_bar), w_bar)
         l_actor = actor_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
-        l_temp = (
-            temperature_loss(self.log_alpha, pi.log_prob, self.target_entropy)
-            if cfg.learn_temperature
-            else torch.zeros(())
-        )
+        l_temp = self._temperature.loss(pi.log_prob)
 
         # Eq. 15
         kl_per_task = belief.kl_to_standard_normal() if cfg.encoder.information_bottleneck else torch.zeros(len(z_task))

@@ -17,8 +17,9 @@ class MetaCARDConfig:
     """Widths and learning rate of π, ψ, φ, w, f and h (PEARL's 3 × 300, 3e-4)."""
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(use_next_obs=True))
     """g_η; context transitions are (s, a, s', r) as in Eq. 2. ``kl_weight`` is the α of Eq. 15."""
-    sac: SACConfig = field(default_factory=SACConfig)
-    """γ, the ψ-target Polyak rate τ, the reward scale c (every loss sees r = c·r_env), rlkit's regularisers."""
+    sac: SACConfig = field(default_factory=lambda: SACConfig(learn_temperature=True))
+    """γ, the ψ-target Polyak rate τ, the reward scale c (every loss sees r = c·r_env), rlkit's regularisers,
+    and the actor's SAC temperature: tuned by default (SAC v2; not the α of Eq. 15)."""
     data: DataConfig = field(default_factory=DataConfig)
     lam: float = 0.5
     """λ of Eq. 9, the weight of L_aux in L_dynamics; the paper only says λ ∈ [0, 1]."""
@@ -29,14 +30,6 @@ class MetaCARDConfig:
     phi_uses_z: bool = True
     """φ(s, z) state features with the forward/inverse models of Eqs. 6–8 (True), or the paper's
     reward-only simplification φ(s, a, s') without z, trained by L_r alone (False)."""
-    learn_temperature: bool = True
-    """SAC v2 automatic entropy tuning of the actor's temperature (not the α of Eq. 15)."""
-    init_temperature: float = 1.0
-    """Initial (or, without tuning, fixed) SAC temperature."""
-    target_entropy: float | None = None
-    """Entropy target of the temperature loss, nats; None means −|A|."""
-    temperature_lr: float = 3e-4
-    """Adam learning rate of log α_SAC."""
     encoder_critic_target: Literal["reward", "csf"] = "reward"
     """Target of the Q-space Bellman error that stands for −log p(Q) in Eq. 15 (the encoder's critic term):
     "reward" = r + γ min_j ψ̄_jᵀw(z̄) with the observed reward (PEARL's log p(Q) on Q = ψᵀw);
@@ -48,5 +41,3 @@ class MetaCARDConfig:
         check(0.0 <= self.lam <= 1.0, f"lam must be in [0, 1] (Eq. 9), got {self.lam}")
         check(0.0 <= self.beta <= BETA_MAX, f"beta must be in [0, {BETA_MAX}], got {self.beta}")
         check(self.feature_dim >= 1, f"feature_dim must be >= 1, got {self.feature_dim}")
-        check(self.init_temperature > 0, f"init_temperature must be > 0, got {self.init_temperature}")
-        check(0 < self.temperature_lr < 1, f"temperature_lr must be in (0, 1), got {self.temperature_lr}")

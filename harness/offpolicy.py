@@ -15,7 +15,7 @@ import numpy as np
 
 from harness.collect import rollout
 from harness.config import RunConfig
-from harness.protocol import EvalResult, evaluate
+from harness.protocol import EvalResult, eval_metrics, eval_tasks, evaluate_splits
 from harness.suites.base import TaskSuite
 from harness.trainer import IterationLog
 from harness.vec_env import VecMetaEnv
@@ -51,10 +51,7 @@ class OffPolicyTrainer:
         self.env_steps = 0
 
     def _eval_tasks(self, split: str) -> list:
-        p = self.cfg.protocol
-        tasks = self.suite.train_tasks if split == "train" else self.suite.test_tasks
-        limit = p.max_train_tasks if split == "train" else p.max_test_tasks
-        return tasks[:limit] if limit is not None else tasks
+        return eval_tasks(self.suite.train_tasks, self.suite.test_tasks, self.cfg.protocol, split)
 
     # ---- collection -------------------------------------------------------------------------
     def _collect(self, task_ids: np.ndarray, num_steps: int, posterior: bool, to_encoder: bool) -> None:
@@ -123,17 +120,9 @@ class OffPolicyTrainer:
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self) -> dict[str, EvalResult]:
-        return {
-            split: evaluate(
-                self.agent,
-                self.vec,
-                self._eval_tasks(split),
-                self.cfg.protocol,
-                self.rngs["eval"],
-                self.generators["eval_act"],
-            )
-            for split in ("train", "test")
-        }
+        return evaluate_splits(
+            self.agent, self.vec, self.suite, self.cfg.protocol, self.rngs["eval"], self.generators["eval_act"]
+        )
 
     def run_iteration(self, clock: Callable[[], float]) -> IterationLog:
         t0 = clock()
@@ -146,11 +135,7 @@ class OffPolicyTrainer:
         sch = self.cfg.schedule
         evals = self.evaluate() if self.iteration % sch.eval_every == 0 or self.iteration == sch.num_iterations else {}
         t3 = clock()
-        for split, res in evals.items():
-            metrics[f"eval/{split}/success_rate"] = res.success_rate
-            metrics[f"eval/{split}/return"] = res.ret
-            for k, r in enumerate(res.returns_by_episode):
-                metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)
+        metrics.update(eval_metrics(evals))
         metrics.update(
             {
                 "time/env_steps_per_s": (self.env_steps - steps0) / max(t1 - t0, 1e-9),

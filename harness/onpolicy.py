@@ -25,7 +25,7 @@ import torch
 from harness.budgets import SuiteKind, protocol_for
 from harness.collect import Rollout, rollout
 from harness.config import RunConfig
-from harness.protocol import EvalResult, evaluate
+from harness.protocol import EvalResult, eval_metrics, eval_tasks, evaluate_splits
 from harness.suites.base import TaskSuite
 from harness.trainer import IterationLog
 from harness.vec_env import VecMetaEnv
@@ -197,10 +197,7 @@ class OnPolicyTrainer:
         self.env_steps = 0
 
     def _eval_tasks(self, split: str) -> list:
-        p = self.cfg.protocol
-        tasks = self.suite.train_tasks if split == "train" else self.suite.test_tasks
-        limit = p.max_train_tasks if split == "train" else p.max_test_tasks
-        return tasks[:limit] if limit is not None else tasks
+        return eval_tasks(self.suite.train_tasks, self.suite.test_tasks, self.cfg.protocol, split)
 
     # ---- collection -------------------------------------------------------------------------
     def sample_tasks(self) -> np.ndarray:
@@ -225,17 +222,9 @@ class OnPolicyTrainer:
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self) -> dict[str, EvalResult]:
-        return {
-            split: evaluate(
-                self.agent,
-                self.vec,
-                self._eval_tasks(split),
-                self.cfg.protocol,
-                self.rngs["eval"],
-                self.generators["eval_act"],
-            )
-            for split in ("train", "test")
-        }
+        return evaluate_splits(
+            self.agent, self.vec, self.suite, self.cfg.protocol, self.rngs["eval"], self.generators["eval_act"]
+        )
 
     def run_iteration(self, clock: Callable[[], float]) -> IterationLog:
         sch = self.cfg.schedule
@@ -252,11 +241,7 @@ class OnPolicyTrainer:
         metrics["train/trial_return"] = float(returns.sum(1).mean())
         for k, r in enumerate(returns.mean(0)):
             metrics[f"train/return_episode_{k + 1}"] = float(r)
-        for split, res in evals.items():
-            metrics[f"eval/{split}/success_rate"] = res.success_rate
-            metrics[f"eval/{split}/return"] = res.ret
-            for k, r in enumerate(res.returns_by_episode):
-                metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)
+        metrics.update(eval_metrics(evals))
         metrics.update(
             {
                 "time/env_steps_per_s": (self.env_steps - steps0) / max(t1 - t0, 1e-9),

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from harness.collect import rollout
-from harness.suites.base import Task
+from harness.suites.base import Task, TaskSuite
 from harness.vec_env import VecMetaEnv
 from metacard.core.config import check
 from metacard.core.protocols import MetaAgent
@@ -113,3 +113,38 @@ def evaluate(
         latents=np.concatenate(latents),
         task_index=np.asarray(index),
     )
+
+
+def eval_tasks(tasks_train: list[Task], tasks_test: list[Task], protocol: ProtocolConfig, split: str) -> list[Task]:
+    """The tasks a split is meta-tested on: the first ``max_{train,test}_tasks`` of the suite's list."""
+    tasks = tasks_train if split == "train" else tasks_test
+    limit = protocol.max_train_tasks if split == "train" else protocol.max_test_tasks
+    return tasks[:limit] if limit is not None else tasks
+
+
+def evaluate_splits(
+    agent: MetaAgent,
+    vec: VecMetaEnv,
+    suite: TaskSuite,
+    protocol: ProtocolConfig,
+    rng: np.random.Generator,
+    generator: torch.Generator,
+) -> dict[str, EvalResult]:
+    """`evaluate` on the train subset and the test tasks, as every trainer reports them."""
+    return {
+        split: evaluate(
+            agent, vec, eval_tasks(suite.train_tasks, suite.test_tasks, protocol, split), protocol, rng, generator
+        )
+        for split in ("train", "test")
+    }
+
+
+def eval_metrics(evals: dict[str, EvalResult]) -> dict[str, float]:
+    """``eval/{split}/success_rate``, ``/return`` and ``/return_episode_k`` (docs/metrics.md)."""
+    metrics: dict[str, float] = {}
+    for split, res in evals.items():
+        metrics[f"eval/{split}/success_rate"] = res.success_rate
+        metrics[f"eval/{split}/return"] = res.ret
+        for k, r in enumerate(res.returns_by_episode):
+            metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)
+    return metrics

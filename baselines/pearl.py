@@ -108,12 +108,7 @@ class PEARLAgent(SetEncoderAgent):
         # policy step, with the new-action Q values taken from the just-updated Q networks.
         critic, z = self.critic_losses(batch)
         self._step(("encoder", "qf"), critic.q + critic.kl)
-        actor = self.actor_losses(batch.rl.flat().obs, z.detach())
-        self._step(("vf",), actor.v)
-        soft_update(self.target_vf, self.vf, self.cfg.sac.tau)
-        self._step(("policy",), actor.policy)
-        if self.temperature.learn:
-            self._step(("temperature",), actor.temperature)
+        actor = self.actor_step(batch.rl.flat().obs, z.detach())
         return {
             "loss/q": critic.q.item(),
             "loss/kl": critic.kl.item(),
@@ -123,6 +118,17 @@ class PEARLAgent(SetEncoderAgent):
             "log_pi_mean": actor.log_pi_mean.item(),
             "alpha": self.temperature.value.item(),
         }
+
+    def actor_step(self, obs: Tensor, z_bar: Tensor) -> PEARLActorLosses:
+        """The second half of ``update``: the V step, the target-V update, the policy step and (SAC v2
+        only) the temperature step, in oyster's order. SFC and CCM reuse it."""
+        actor = self.actor_losses(obs, z_bar)
+        self._step(("vf",), actor.v)
+        soft_update(self.target_vf, self.vf, self.cfg.sac.tau)
+        self._step(("policy",), actor.policy)
+        if self.temperature.learn:
+            self._step(("temperature",), actor.temperature)
+        return actor
 
     def _step(self, names: tuple[str, ...], loss: Tensor) -> None:
         params = [p for n in names for p in getattr(self, n).parameters()]

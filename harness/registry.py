@@ -8,6 +8,11 @@ from metacard.core.method import MethodSpec
 
 METHOD_MODULES: dict[str, str] = {
     "pearl": "baselines.pearl",
+    "rl2": "baselines.rl2",
+    "varibad": "baselines.varibad",
+    "metacard": "metacard.agent",
+    "sfc": "baselines.sfc",
+    "ccm": "baselines.ccm",
 }
 
 

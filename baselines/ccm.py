@@ -1,0 +1,331 @@
+"""CCM (Fu et al., AAAI 2021) on the shared contract.
+
+Reference: TJU-DRL-LAB/self-supervised-rl@ece9562, RL_with_Environment_Representation/ccm
+(`rlkit/torch/sac/agent.py` compute_logits / explore_reward, `sac.py` _pre_take_step /
+_take_step / _take_step_exp, `rlkit/core/rl_algorithm.py`); ../shared/reference/algorithms.md §5;
+docs/methods/ccm.md lists every deviation.
+
+PEARL (`baselines.pearl`) plus:
+- a contrastive context encoder: InfoNCE over the tasks of the meta-batch between the online
+  encoder's z of one context draw and a momentum (Polyak) key encoder's z of a second, independent
+  draw of the same task, with CURL's bilinear score zₐᵀ W z_k; preceded by ``pretrain_steps``
+  contrastive-only updates (the first calls of ``update``);
+- an exploration agent (a second PEARL SAC on [s, z_prev]) trained on r + r_int, where
+  r_int = CE(z_prev) − CE(z_new) is the drop of the contrastive loss that one transition brings;
+  it acts for the first ``explore_episodes`` episodes after every ``reset``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from baselines.pearl import PEARLAgent, PEARLConfig
+from metacard.core.config import EncoderConfig, NetConfig, SACConfig, check
+from metacard.core.encoders import context_features
+from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec
+from metacard.core.sac import bellman_target, soft_update
+from metacard.core.types import TrainBatch, TransitionBatch
+
+
+@dataclass(frozen=True)
+class CCMConfig(PEARLConfig):
+    """PEARL's blocks with CCM's defaults (ccm/configs/default.py), and CCM's own fields."""
+
+    net: NetConfig = field(default_factory=lambda: NetConfig(hidden=(300, 300)))
+    """Policy, Q and V widths of both agents (CCM: 2 × 300)."""
+    encoder: EncoderConfig = field(
+        default_factory=lambda: EncoderConfig(
+            latent_dim=7, hidden=(400, 400, 400), information_bottleneck=False, use_next_obs=True
+        )
+    )
+    """CCM: latent 7, encoder 3 × 400, deterministic z (no bottleneck), (s, a, r, s') transitions."""
+    sac: SACConfig = field(default_factory=lambda: SACConfig(reward_scale=10.0))
+    contrastive_weight: float = 10.0
+    """Weight of the InfoNCE loss (hard-coded 10 in the official code)."""
+    key_encoder_tau: float = 0.005
+    """Polyak rate of the momentum key encoder (official encoder_tau)."""
+    pretrain_steps: int = 80_000
+    """Contrastive-only updates before RL training (official num_pretrain_steps_per_itr, at iteration 0)."""
+    explore_episodes: int = 2
+    """Episodes after each ``reset`` acted by the exploration policy (official meta_episode_len; keep it
+    <= the protocol's exploration episodes, 2 for MuJoCo and the toy suites, 3 for ML1)."""
+    intrinsic_weight: float = 1.0
+    """The exploration agent's reward is r + intrinsic_weight · r_int (official: 1, hard-coded)."""
+
+    def __post_init__(self) -> None:
+        check(self.contrastive_weight >= 0, f"contrastive_weight must be >= 0, got {self.contrastive_weight}")
+        check(0 < self.key_encoder_tau <= 1, f"key_encoder_tau must be in (0, 1], got {self.key_encoder_tau}")
+        check(self.pretrain_steps >= 0, f"pretrain_steps must be >= 0, got {self.pretrain_steps}")
+        check(self.explore_episodes >= 0, f"explore_episodes must be >= 0, got {self.explore_episodes}")
+        check(self.intrinsic_weight >= 0, f"intrinsic_weight must be >= 0, got {self.intrinsic_weight}")
+
+
+# ---- the contrastive score, as pure functions ---------------------------------------------------
+
+
+def bilinear_logits(z_a: Tensor, z_k: Tensor, w: Tensor) -> Tensor:
+    """CURL's score zₐᵀ W z_k against every key, minus the row max: z_a [..., Z], z_k [K, Z], w [Z, Z] -> [..., K]."""
+    logits = z_a @ w @ z_k.T
+    return logits - logits.max(dim=-1, keepdim=True).values  # for stability; cross-entropy is shift-invariant
+
+
+def own_task_cross_entropy(logits: Tensor) -> Tensor:
+    """−log softmax(logits)[own task] for logits [T, ..., T] whose row t belongs to task t: [T, ...]."""
+    t = logits.shape[0]
+    own = torch.arange(t).view(t, *([1] * (logits.dim() - 1)))
+    return -logits.log_softmax(dim=-1).gather(-1, own.expand(*logits.shape[:-1], 1)).squeeze(-1)
+
+
+def info_nce(logits: Tensor) -> Tensor:
+    """InfoNCE over tasks: mean cross-entropy of [T, T] logits with the diagonal as labels."""
+    return own_task_cross_entropy(logits).mean()
+
+
+def information_gain(score: nn.Module, z_prev: Tensor, z_new: Tensor, keys: Tensor) -> Tensor:
+    """r_int = CE(z_prev) − CE(z_new) [T, ...]: the drop in the contrastive loss of task t's row
+    (official `explore_reward`); z_prev, z_new [T, ..., Z], keys [T, Z] (task t's key is row t)."""
+    return own_task_cross_entropy(score(z_prev, keys)) - own_task_cross_entropy(score(z_new, keys))
+
+
+class BilinearScore(nn.Module):
+    """The learnable W of zₐᵀ W z_k, initialised U(0, 1) as in the official code."""
+
+    def __init__(self, latent_dim: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.rand(latent_dim, latent_dim))
+
+    def forward(self, z_a: Tensor, z_k: Tensor) -> Tensor:
+        return bilinear_logits(z_a, z_k, self.weight)
+
+
+@dataclass(frozen=True)
+class CCMContrastiveLosses:
+    nce: Tensor  # contrastive_weight · InfoNCE(zₐ(c), z_k(c')): trains the encoder and W
+    accuracy: Tensor  # fraction of tasks whose own key scores highest, for logging
+
+
+@dataclass(frozen=True)
+class IntrinsicReward:
+    """What the exploration agent trains on, recomputed at update time for the RL batch [T*B, *]."""
+
+    z_prev: Tensor  # [T*B, Z] posterior mean of a context prefix of the task (the exploration policy's input)
+    z_new: Tensor  # [T*B, Z] the same prefix plus the transition
+    r_int: Tensor  # [T*B, 1] CE(z_prev) − CE(z_new) against the key encoder's z of every task
+
+
+class CCMAgent(PEARLAgent):
+    def __init__(self, cfg: CCMConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
+        super().__init__(cfg, obs_dim, act_dim, generator)
+        self.cfg: CCMConfig = cfg
+        self.data_spec = cfg.data.spec(num_context_draws=2)  # CCM's positive pairs
+        self.key_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.score = BilinearScore(cfg.encoder.latent_dim)
+        self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=cfg.net.lr)
+        # The exploration agent is PEARL's SAC again (official: qf1_exp, qf2_exp, vf_exp, policy_exp),
+        # reading z from our encoder and never training it.
+        self.explorer = PEARLAgent(cfg, obs_dim, act_dim, generator)
+        self.explorer.encoder = self.encoder
+        del self.explorer.optimizers["encoder"]
+        self.num_updates = 0
+
+    # ---- acting: the exploration policy for the first explore_episodes episodes ----------------
+    def reset(self, num_envs: int, generator: torch.Generator) -> None:
+        super().reset(num_envs, generator)
+        self._episodes = np.zeros(num_envs, np.int64)
+        # running product-of-Gaussians statistics of the online context (Σ precision, Σ precision · mean)
+        self._precision = torch.zeros(num_envs, self.latent_dim)
+        self._weighted_mean = torch.zeros(num_envs, self.latent_dim)
+
+    def exploring(self) -> np.ndarray:
+        """[E] bool: slots acting with the exploration policy."""
+        return self._episodes < self.cfg.explore_episodes
+
+    def exploration_z(self) -> Tensor:
+        """z_prev [E, Z]: the posterior mean of each slot's online context so far (the prior mean 0 when empty)."""
+        return torch.where(self._precision > 0, self._weighted_mean / self._precision.clamp_min(1e-12), 0.0)
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        action = super().act(obs, deterministic)
+        explore = self.exploring()
+        if explore.any():
+            with torch.no_grad():
+                x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), self.exploration_z()], dim=-1)
+                a_exp = self.explorer.policy(x, deterministic=deterministic, generator=self._act_rng).action.numpy()
+            action = np.where(explore[:, None], a_exp, action)
+        return action
+
+    def observe(
+        self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
+    ) -> None:
+        super().observe(obs, act, rew, next_obs, active)
+        slots = np.flatnonzero(active & self.exploring())
+        if len(slots):  # z_prev changes with every transition (official: the context is re-encoded each step)
+            rows = torch.as_tensor(np.stack([self._context[s][-1] for s in slots]))
+            with torch.no_grad():
+                mean, precision = self.row_factors(rows)
+            self._precision[slots] += precision
+            self._weighted_mean[slots] += precision * mean
+
+    def end_episode(self, slots: np.ndarray, infer: bool) -> None:
+        super().end_episode(slots, infer)
+        self._episodes[slots] += 1
+
+    def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
+        # The harness conditions only in its posterior collection phases, which exist to train the
+        # exploitation policy on posterior z: those slots stop exploring.
+        super().condition(slots, context)
+        self._episodes[slots] = np.maximum(self._episodes[slots], self.cfg.explore_episodes)
+
+    def row_factors(self, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-transition Gaussian factors (mean, precision) [..., Z] of encoder rows [..., C].
+
+        The posterior of a set is Σ precision · mean / Σ precision (product of Gaussians; without the
+        bottleneck every precision is 1, which gives the deterministic encoder's average).
+        """
+        belief = self.encoder.infer(rows.reshape(-1, 1, rows.shape[-1]))
+        precision = belief.var.reciprocal() if self.cfg.encoder.information_bottleneck else torch.ones_like(belief.var)
+        shape = (*rows.shape[:-1], self.latent_dim)
+        return belief.mean.view(shape), precision.view(shape)
+
+    # ---- losses ---------------------------------------------------------------------------------
+    def keys(self, batch: TrainBatch) -> Tensor:
+        """The momentum encoder's posterior means [T, Z] of the second context draw (keys carry no gradient)."""
+        assert batch.context_extra is not None, "CCM needs two context draws (DataSpec.num_context_draws=2)"
+        with torch.no_grad():
+            return self.key_encoder.infer(context_features(batch.context_extra, self.use_next_obs)).mean
+
+    def contrastive_losses(self, z_anchor: Tensor, keys: Tensor) -> CCMContrastiveLosses:
+        """Positives: the two context draws of one task; negatives: the other tasks of the meta-batch."""
+        logits = self.score(z_anchor, keys)  # [T, T]
+        accuracy = (logits.argmax(-1) == torch.arange(len(logits))).float().mean()
+        return CCMContrastiveLosses(self.cfg.contrastive_weight * info_nce(logits), accuracy)
+
+    def prefix_latents(self, context_rows: Tensor, new_rows: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior means of the first k[t, b] context transitions of task t, without and with new row b.
+
+        context_rows [T, N, C], new_rows [T, B, C], k [T, B] in 0..N -> z_prev, z_new [T, B, Z]
+        (z_prev is the prior mean 0 where k = 0).
+        """
+        mean_c, prec_c = self.row_factors(context_rows)  # [T, N, Z]
+        mean_x, prec_x = self.row_factors(new_rows)  # [T, B, Z]
+        zero = torch.zeros_like(prec_c[:, :1])
+        prec_prefix = torch.cat([zero, prec_c.cumsum(1)], 1)  # [T, N+1, Z]: entry k sums the first k rows
+        wmean_prefix = torch.cat([zero, (prec_c * mean_c).cumsum(1)], 1)
+        index = k.unsqueeze(-1).expand(-1, -1, self.latent_dim)
+        prec_k, wmean_k = prec_prefix.gather(1, index), wmean_prefix.gather(1, index)  # [T, B, Z]
+        z_prev = torch.where(prec_k > 0, wmean_k / prec_k.clamp_min(1e-12), 0.0)
+        z_new = (wmean_k + prec_x * mean_x) / (prec_k + prec_x)
+        return z_prev, z_new
+
+    @torch.no_grad()
+    def intrinsic_reward(self, batch: TrainBatch, keys: Tensor) -> IntrinsicReward:
+        """r_int for every RL transition, against a random-length prefix of its task's context.
+
+        The buffers keep only env rewards, so the official per-step reward of the exploration rollout
+        is recomputed here: z_prev encodes the first k ~ U{0..N−1} context transitions of the task,
+        z_new the same k plus the RL transition (`prefix_latents`); r_int is the information gain
+        against the key encoder's z of the meta-batch's tasks (``keys`` [T, Z]).
+        """
+        t, n, b = batch.context.num_tasks, batch.context.size, batch.rl.size
+        k = torch.randint(0, n, (t, b), generator=self.generator)
+        z_prev, z_new = self.prefix_latents(
+            context_features(batch.context, self.use_next_obs), context_features(batch.rl, self.use_next_obs), k
+        )
+        r_int = information_gain(self.score, z_prev, z_new, keys)  # [T, B]
+        return IntrinsicReward(z_prev.flatten(0, 1), z_new.flatten(0, 1), r_int.reshape(-1, 1))
+
+    def exploration_q_loss(self, batch: TrainBatch, ir: IntrinsicReward) -> Tensor:
+        """Σ_j mean((Q_exp,j(s, a, z_prev) − y)²), y = scale·(r + λ r_int) + (1 − d)·γ·V̄_exp(s', z_new)."""
+        sac, ex, rl = self.cfg.sac, self.explorer, batch.rl.flat()
+        q_pred = ex.qf(torch.cat([rl.obs, rl.act, ir.z_prev], -1))  # [2, T*B, 1]
+        with torch.no_grad():
+            v_next = ex.target_vf(torch.cat([rl.next_obs, ir.z_new], -1))
+            r_explore = rl.rew + self.cfg.intrinsic_weight * ir.r_int
+            y = bellman_target(r_explore, rl.terminated, v_next, sac.reward_scale, sac.discount)
+        return (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+
+    # ---- one gradient step ----------------------------------------------------------------------
+    def update(self, batch: TrainBatch) -> dict[str, float]:
+        self.num_updates += 1
+        if self.num_updates <= self.cfg.pretrain_steps:
+            return self._pretrain_step(batch)
+        keys = self.keys(batch)
+        ir = self.intrinsic_reward(batch, keys)  # with the parameters every other loss of this step sees
+        # exploitation agent: PEARL's step, the encoder also trained by the contrastive loss
+        critic, z = self.critic_losses(batch)
+        con = self.contrastive_losses(z[:: self.data_spec.batch_size], keys)  # one z per task, as critic's
+        self._step(("encoder", "qf", "score"), critic.q + critic.kl + con.nce)
+        soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
+        obs = batch.rl.flat().obs
+        actor = self.actor_step(obs, z.detach())
+        # exploration agent: PEARL's SAC on [s, z_prev] with reward r + λ r_int
+        q_exp = self.exploration_q_loss(batch, ir)
+        self.explorer._step(("qf",), q_exp)
+        actor_exp = self.explorer.actor_step(obs, ir.z_prev)
+        stats = {
+            "loss/q": critic.q,
+            "loss/kl": critic.kl,
+            "loss/contrastive": con.nce,
+            "loss/v": actor.v,
+            "loss/policy": actor.policy,
+            "q_mean": critic.q_mean,
+            "log_pi_mean": actor.log_pi_mean,
+            "alpha": self.temperature.value,
+            "contrastive_accuracy": con.accuracy,
+            "explore/loss/q": q_exp,
+            "explore/loss/v": actor_exp.v,
+            "explore/loss/policy": actor_exp.policy,
+            "explore/log_pi_mean": actor_exp.log_pi_mean,
+            "explore/alpha": self.explorer.temperature.value,
+            "explore/intrinsic_reward": ir.r_int.mean(),
+        }
+        return {**{k: v.item() for k, v in stats.items()}, "phase/pretrain": 0.0}
+
+    def _pretrain_step(self, batch: TrainBatch) -> dict[str, float]:
+        """Contrastive-only update (official `_pre_take_step`): InfoNCE, plus kl_weight/10 · KL with the bottleneck."""
+        belief, z_task = self.encode(batch.context)
+        con = self.contrastive_losses(z_task, self.keys(batch))
+        kl = (
+            self.cfg.encoder.kl_weight / 10 * belief.kl_to_standard_normal().sum()
+            if self.cfg.encoder.information_bottleneck
+            else torch.zeros(())
+        )
+        self._step(("encoder", "score"), con.nce + kl)
+        soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
+        return {
+            "loss/contrastive": con.nce.item(),
+            "loss/kl": kl.item(),
+            "contrastive_accuracy": con.accuracy.item(),
+            "phase/pretrain": 1.0,
+        }
+
+    # ---- checkpointing --------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["nets"].update(key_encoder=self.key_encoder.state_dict(), score=self.score.state_dict())
+        explorer = self.explorer.state_dict()
+        del explorer["nets"]["encoder"]  # ours
+        return {**state, "explorer": explorer, "num_updates": self.num_updates}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        self.explorer.load_state_dict(state.pop("explorer"))
+        self.num_updates = int(state.pop("num_updates"))
+        super().load_state_dict(state)
+
+
+PRETRAIN_STEPS = {"smoke": 5, "small": 1000, "paper": 80_000}
+"""Contrastive pre-training per budget: ~8 % of the run's updates, the official 80k of 1M at paper size."""
+
+METHOD = MethodSpec(
+    name="ccm",
+    config_cls=CCMConfig,
+    build=CCMAgent,
+    budget_overrides={b: {**o, "pretrain_steps": PRETRAIN_STEPS[b]} for b, o in SAC_FAMILY_BUDGETS.items()},
+)

@@ -1,0 +1,311 @@
+"""CCM: the contrastive score and losses by hand, the intrinsic reward, gradient routing, phases and acting."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from baselines.ccm import (
+    BilinearScore,
+    CCMConfig,
+    bilinear_logits,
+    info_nce,
+    information_gain,
+    own_task_cross_entropy,
+)
+from harness.config import resolve
+from harness.registry import get_method
+from metacard.core.encoders import context_features
+from metacard.core.seeding import seed_torch_init
+from metacard.core.types import TrainBatch
+from tests.test_pearl import _batch
+
+OWN = ("encoder", "key_encoder", "score", "policy", "qf", "vf", "target_vf")
+EXPLORER = ("policy", "qf", "vf", "target_vf")
+
+
+def _agent(overrides: dict | None = None):
+    cfg = resolve("ccm", "point-robot", budget="smoke", overrides={"algo.pretrain_steps": 0, **(overrides or {})})
+    seed_torch_init(0)
+    return get_method("ccm").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
+
+
+def _train_batch(agent, seed: int = 0) -> TrainBatch:
+    spec = agent.data_spec
+    t = spec.meta_batch
+    return TrainBatch(
+        np.arange(t),
+        _batch(t, spec.context_size, 2, 2, seed=seed),
+        _batch(t, spec.batch_size, 2, 2, seed=seed + 1),
+        _batch(t, spec.context_size, 2, 2, seed=seed + 2),
+    )
+
+
+def _modules(agent) -> dict[str, torch.nn.Module]:
+    mods = {n: getattr(agent, n) for n in OWN}
+    mods.update({f"explorer.{n}": getattr(agent.explorer, n) for n in EXPLORER})
+    return mods
+
+
+def _reached(agent, loss: torch.Tensor) -> set[str]:
+    mods = _modules(agent)
+    for m in mods.values():
+        for p in m.parameters():
+            p.grad = None
+    loss.backward(retain_graph=True)
+    return {n for n, m in mods.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())}
+
+
+def _snapshot(agent) -> dict[str, list[torch.Tensor]]:
+    return {n: [p.detach().clone() for p in m.parameters()] for n, m in _modules(agent).items()}
+
+
+def _changed(agent, before: dict[str, list[torch.Tensor]]) -> set[str]:
+    mods = _modules(agent)
+    return {n for n, old in before.items() if any(not torch.equal(a, b) for a, b in zip(old, mods[n].parameters()))}
+
+
+# ---- the contrastive score by hand ----------------------------------------------------------------
+
+
+def test_bilinear_logits_by_hand() -> None:
+    z_a = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    z_k = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    w = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
+    # z_a W z_kᵀ = [[1, 3], [4, 8], [5, 11]], minus each row's max
+    torch.testing.assert_close(bilinear_logits(z_a, z_k, w), torch.tensor([[-2.0, 0.0], [-4.0, 0.0], [-6.0, 0.0]]))
+
+
+def test_bilinear_score_module_uses_its_weight_initialised_in_the_unit_interval() -> None:
+    score = BilinearScore(3)
+    assert score.weight.shape == (3, 3) and 0.0 <= score.weight.min() and score.weight.max() <= 1.0
+    z_a, z_k = torch.randn(4, 3), torch.randn(4, 3)
+    raw = z_a @ score.weight @ z_k.T
+    torch.testing.assert_close(score(z_a, z_k), raw - raw.max(-1, keepdim=True).values)
+
+
+def test_info_nce_with_a_known_logit_matrix() -> None:
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
+    by_hand = (-math.log(math.e**2 / (math.e**2 + 2)) - math.log(math.e / (math.e + 2)) + math.log(3)) / 3
+    assert info_nce(logits).item() == pytest.approx(by_hand)
+    assert info_nce(logits).item() == pytest.approx(F.cross_entropy(logits, torch.arange(3)).item())
+
+
+def test_own_task_cross_entropy_picks_each_rows_own_task() -> None:
+    logits = torch.zeros(2, 3, 2)  # [T=2, B=3, T=2]
+    logits[1, 2] = torch.tensor([0.0, math.log(3.0)])  # task 1's own key 3x as likely: CE = log(4/3)
+    ce = own_task_cross_entropy(logits)
+    assert ce.shape == (2, 3)
+    torch.testing.assert_close(ce[1, 2], torch.tensor(math.log(4 / 3)))
+    torch.testing.assert_close(ce[0], torch.full((3,), math.log(2.0)))
+
+
+def test_information_gain_is_the_drop_in_cross_entropy_by_hand() -> None:
+    score = BilinearScore(2)
+    with torch.no_grad():
+        score.weight.copy_(torch.eye(2))
+    keys = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    z_prev = torch.zeros(2, 1, 2)  # no information: CE = log 2 for both tasks
+    z_new = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]])  # points at task 0's key
+    r = information_gain(score, z_prev, z_new, keys)
+    # task 0: its own key now scores 1 against 0, CE = log(1 + e⁻¹); task 1 was pointed the wrong way, CE = log(1 + e)
+    want = [[math.log(2.0) - math.log(1 + math.exp(-1))], [math.log(2.0) - math.log(1 + math.e)]]
+    torch.testing.assert_close(r, torch.tensor(want))
+
+
+def test_agent_contrastive_loss_is_ten_times_info_nce_against_the_key_encoder() -> None:
+    agent = _agent()
+    batch = _train_batch(agent)
+    z = agent.encode(batch.context)[1]
+    keys = agent.key_encoder.infer(context_features(batch.context_extra, True)).mean
+    expected = 10.0 * F.cross_entropy(z @ agent.score.weight @ keys.T, torch.arange(len(z)))
+    assert agent.contrastive_losses(z, agent.keys(batch)).nce.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+# ---- the intrinsic reward's latents ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bottleneck", [False, True])
+def test_prefix_latents_equal_the_encoder_posterior_of_the_prefix_with_and_without_the_new_row(
+    bottleneck: bool,
+) -> None:
+    agent = _agent({"algo.encoder.information_bottleneck": bottleneck})
+    ctx, new = torch.randn(2, 5, 7), torch.randn(2, 3, 7)  # point robot rows (s, a, r, s')
+    k = torch.tensor([[0, 2, 5], [1, 4, 3]])
+    z_prev, z_new = agent.prefix_latents(ctx, new, k)
+    with torch.no_grad():
+        for t in range(2):
+            for b in range(3):
+                n = int(k[t, b])
+                want_prev = agent.encoder.infer(ctx[t : t + 1, :n]).mean[0] if n else torch.zeros(agent.latent_dim)
+                want_new = agent.encoder.infer(torch.cat([ctx[t, :n], new[t, b : b + 1]])[None]).mean[0]
+                torch.testing.assert_close(z_prev[t, b], want_prev, rtol=1e-4, atol=1e-5)
+                torch.testing.assert_close(z_new[t, b], want_new, rtol=1e-4, atol=1e-5)
+
+
+# ---- gradient routing ------------------------------------------------------------------------------
+
+
+def test_contrastive_loss_reaches_the_encoder_and_w_but_not_the_key_encoder() -> None:
+    agent = _agent()
+    batch = _train_batch(agent)
+    z = agent.encode(batch.context)[1]
+    assert _reached(agent, agent.contrastive_losses(z, agent.keys(batch)).nce) == {"encoder", "score"}
+
+
+def test_q_loss_reaches_encoder_and_q_and_the_kl_only_the_encoder() -> None:
+    agent = _agent({"algo.encoder.information_bottleneck": True})
+    critic, _ = agent.critic_losses(_train_batch(agent))
+    assert _reached(agent, critic.q) == {"encoder", "qf"}
+    assert critic.kl.item() > 0 and _reached(agent, critic.kl) == {"encoder"}
+
+
+def test_exploration_losses_reach_only_the_exploration_networks() -> None:
+    agent = _agent()
+    batch = _train_batch(agent)
+    ir = agent.intrinsic_reward(batch, agent.keys(batch))
+    assert not ir.z_prev.requires_grad and not ir.r_int.requires_grad
+    assert _reached(agent, agent.exploration_q_loss(batch, ir)) == {"explorer.qf"}
+    actor = agent.explorer.actor_losses(batch.rl.flat().obs, ir.z_prev)
+    assert _reached(agent, actor.v) == {"explorer.vf"}
+    assert _reached(agent, actor.policy) == {"explorer.policy", "explorer.qf"}  # update() steps only the policy
+
+
+def test_update_steps_every_network_and_gives_momentum_encoder_and_targets_no_gradient() -> None:
+    agent = _agent()
+    before = _snapshot(agent)
+    stats = agent.update(_train_batch(agent))
+    assert all(np.isfinite(v) for v in stats.values()) and stats["phase/pretrain"] == 0.0
+    assert _changed(agent, before) == set(_modules(agent))  # targets and the key encoder by Polyak averaging
+    for name in ("key_encoder", "target_vf", "explorer.target_vf"):
+        assert all(p.grad is None for p in _modules(agent)[name].parameters()), name
+    assert agent.explorer.encoder is agent.encoder and "encoder" not in agent.explorer.optimizers
+
+
+def test_pretraining_updates_train_only_the_encoder_and_w() -> None:
+    agent = _agent({"algo.pretrain_steps": 2})
+    for i in range(2):
+        before = _snapshot(agent)
+        stats = agent.update(_train_batch(agent, seed=i))
+        assert stats["phase/pretrain"] == 1.0 and "loss/q" not in stats
+        assert _changed(agent, before) == {"encoder", "key_encoder", "score"}
+    before = _snapshot(agent)
+    assert agent.update(_train_batch(agent, seed=5))["phase/pretrain"] == 0.0
+    assert _changed(agent, before) == set(_modules(agent))
+
+
+def test_pretraining_contrastive_step_lowers_the_contrastive_loss_on_a_fixed_batch() -> None:
+    # the rlkit ±3e-3 last layer starts every z near 0 (logits ≈ 0, loss 10·log T), hence the larger lr
+    agent = _agent({"algo.pretrain_steps": 100, "algo.net.lr": 3e-3})
+    batch = _train_batch(agent)
+    first = agent.update(batch)["loss/contrastive"]
+    assert first == pytest.approx(10 * math.log(agent.data_spec.meta_batch), rel=1e-3)
+    for _ in range(98):
+        agent.update(batch)
+    assert agent.update(batch)["loss/contrastive"] < 0.75 * first
+
+
+# ---- acting ----------------------------------------------------------------------------------------
+
+
+def _policy_action(policy, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
+    with torch.no_grad():
+        return policy(torch.cat([torch.as_tensor(obs), z], -1), deterministic=True).action.numpy()
+
+
+def test_exploration_policy_acts_for_the_first_explore_episodes_then_the_exploitation_policy() -> None:
+    agent = _agent({"algo.explore_episodes": 2})
+    obs = np.random.default_rng(0).normal(size=(3, 2)).astype(np.float32)
+    agent.reset(3, torch.Generator().manual_seed(1))
+    np.testing.assert_allclose(
+        agent.act(obs, True), _policy_action(agent.explorer.policy, obs, torch.zeros(3, agent.latent_dim))
+    )
+    agent.observe(obs, agent.act(obs, True), np.ones(3, np.float32), obs + 0.1, np.ones(3, bool))
+    z_prev = agent.exploration_z()
+    assert z_prev.abs().sum() > 0  # the running posterior moved with the transition
+    np.testing.assert_allclose(agent.act(obs, True), _policy_action(agent.explorer.policy, obs, z_prev))
+    agent.end_episode(np.array([0, 1, 2]), infer=False)
+    agent.end_episode(np.array([0, 1]), infer=True)  # slots 0, 1 finished two episodes, slot 2 one
+    act = agent.act(obs, True)
+    np.testing.assert_allclose(act[:2], _policy_action(agent.policy, obs[:2], agent.z[:2]), rtol=1e-5)
+    z_2 = agent.exploration_z()[2:]
+    np.testing.assert_allclose(act[2], _policy_action(agent.explorer.policy, obs[2:], z_2)[0], rtol=1e-5)
+
+
+def test_harness_posterior_conditioning_switches_a_slot_to_the_exploitation_policy() -> None:
+    agent = _agent({"algo.explore_episodes": 5})
+    agent.reset(2, torch.Generator().manual_seed(1))
+    agent.condition(np.array([1]), _batch(1, 4, 2, 2))
+    assert agent.exploring().tolist() == [True, False]
+
+
+@pytest.mark.parametrize("bottleneck", [False, True])
+def test_running_exploration_latent_is_the_posterior_mean_of_the_online_context(bottleneck: bool) -> None:
+    agent = _agent({"algo.encoder.information_bottleneck": bottleneck})
+    agent.reset(2, torch.Generator().manual_seed(1))
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        obs, act, nxt = (rng.normal(size=(2, 2)).astype(np.float32) for _ in range(3))
+        agent.observe(obs, act, rng.normal(size=2).astype(np.float32), nxt, np.array([True, False]))
+    with torch.no_grad():
+        want = agent.encoder.infer(torch.as_tensor(np.stack(agent._context[0]))[None]).mean[0]
+    torch.testing.assert_close(agent.exploration_z()[0], want, rtol=1e-4, atol=1e-6)
+    assert agent.exploration_z()[1].abs().sum() == 0  # slot 1 saw nothing: the prior mean
+
+
+# ---- config and checkpoints ------------------------------------------------------------------------
+
+
+def test_defaults_follow_the_official_code_and_ask_for_two_context_draws() -> None:
+    cfg = CCMConfig()
+    assert (cfg.encoder.latent_dim, cfg.encoder.hidden, cfg.net.hidden) == (7, (400, 400, 400), (300, 300))
+    assert not cfg.encoder.information_bottleneck and cfg.encoder.use_next_obs and cfg.sac.reward_scale == 10.0
+    assert cfg.contrastive_weight == 10.0 and cfg.pretrain_steps == 80_000
+    assert _agent().data_spec.num_context_draws == 2
+    assert resolve("ccm", "half-cheetah-dir", budget="paper").algo.encoder.hidden == (400, 400, 400)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"contrastive_weight": -1.0},
+        {"key_encoder_tau": 0.0},
+        {"key_encoder_tau": 1.5},
+        {"pretrain_steps": -1},
+        {"explore_episodes": -1},
+        {"intrinsic_weight": -0.5},
+    ],
+)
+def test_invalid_config_values_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        CCMConfig(**bad)
+
+
+def test_state_dict_round_trip_keeps_the_phase_the_explorer_and_the_key_encoder() -> None:
+    agent = _agent({"algo.pretrain_steps": 1})
+    agent.update(_train_batch(agent))
+    agent.update(_train_batch(agent, seed=3))
+    clone = _agent({"algo.pretrain_steps": 1})
+    clone.load_state_dict(copy.deepcopy(agent.state_dict()))  # optimiser states are live references
+    assert clone.num_updates == 2
+    for n, m in _modules(agent).items():
+        for a, b in zip(m.parameters(), _modules(clone)[n].parameters(), strict=True):
+            assert torch.equal(a, b), n
+    assert clone.explorer.encoder is clone.encoder
+    stats = [a.update(_train_batch(a, seed=9)) for a in (agent, clone)]
+    assert stats[0] == stats[1]
+
+
+def test_sac_v2_temperature_is_tuned_separately_for_both_agents_when_the_budget_asks_for_it() -> None:
+    agent = _agent({"algo.sac.learn_temperature": True})
+    temps = (agent.temperature, agent.explorer.temperature)
+    assert temps[0] is not temps[1]
+    before = [t.log_alpha.detach().clone() for t in temps]
+    stats = agent.update(_train_batch(agent))
+    assert all(not torch.equal(b, t.log_alpha.detach()) for b, t in zip(before, temps))
+    assert {"alpha", "explore/alpha"} <= stats.keys()

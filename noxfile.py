@@ -27,8 +27,19 @@ def lint(session: nox.Session) -> None:
 @nox.session
 def smoke(session: nox.Session) -> None:
     """One smoke-budget run of MetaCARD on door-close into the local MLflow store."""
-    session.run(PY, "-m", "harness.cli", "run", "--method", "metacard", "--env", "door-close", "--budget", "smoke",
-                *session.posargs)
+    session.run(
+        PY,
+        "-m",
+        "harness.cli",
+        "run",
+        "--method",
+        "metacard",
+        "--env",
+        "door-close",
+        "--budget",
+        "smoke",
+        *session.posargs,
+    )
 
 
 @nox.session

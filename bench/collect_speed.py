@@ -22,8 +22,11 @@ from harness.vec_env import VecMetaEnv
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--envs", nargs="+", default=["door-close", "button-press", "half-cheetah-dir", "ant-goal",
-                                                  "walker-rand-params", "point-robot"])
+    p.add_argument(
+        "--envs",
+        nargs="+",
+        default=["door-close", "button-press", "half-cheetah-dir", "ant-goal", "walker-rand-params", "point-robot"],
+    )
     p.add_argument("--slots", type=int, default=5)
     p.add_argument("--steps", type=int, default=2000, help="per slot")
     args = p.parse_args()
@@ -37,8 +40,9 @@ def main() -> None:
         vec.set_tasks([suite.train_tasks[i % len(suite.train_tasks)] for i in range(args.slots)])
         agent.reset(args.slots, torch.Generator().manual_seed(0))
         t0 = time.perf_counter()
-        out = rollout(vec, agent, np.random.default_rng(0), num_slots=args.slots, deterministic=False,
-                      min_steps=args.steps)
+        out = rollout(
+            vec, agent, np.random.default_rng(0), num_slots=args.slots, deterministic=False, min_steps=args.steps
+        )
         dt = time.perf_counter() - t0
         print(f"{env:24s} {args.slots:5d} {out.num_steps / dt:12.0f}")
         vec.close()

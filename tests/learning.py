@@ -38,8 +38,13 @@ class LearningResult:
     seconds: float
 
 
-def adapted_vs_prior(method: str, env: str = "point-robot", overrides: dict[str, Any] | None = None,
-                     seed: int = 0, variant: str = "default") -> LearningResult:
+def adapted_vs_prior(
+    method: str,
+    env: str = "point-robot",
+    overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+    variant: str = "default",
+) -> LearningResult:
     t0 = time.perf_counter()
     cfg = resolve(method, env, seed, "small", variant, {**TOY_LEARNING, **(overrides or {})})
     suite = make_suite(env, seed, cfg.suite)
@@ -52,10 +57,15 @@ def adapted_vs_prior(method: str, env: str = "point-robot", overrides: dict[str,
     episodes = cfg.protocol.episodes_per_trial
     prior_only = dataclasses.replace(cfg.protocol, num_prior_episodes=episodes)
     scores = [
-        evaluate(agent, trainer.vec, suite.test_tasks, protocol, numpy_stream(seed, "test-eval"),
-                 torch_stream(seed, "test-eval")).ret
+        evaluate(
+            agent,
+            trainer.vec,
+            suite.test_tasks,
+            protocol,
+            numpy_stream(seed, "test-eval"),
+            torch_stream(seed, "test-eval"),
+        ).ret
         for protocol in (cfg.protocol, prior_only)
     ]
     trainer.close()
     return LearningResult(float(scores[0]), float(scores[1]), time.perf_counter() - t0)
-

@@ -59,6 +59,10 @@ def test_corrupt_checkpoint_is_refused_and_the_finished_run_is_kept(capsys, mlfl
 
 
 def test_console_script_exit_code(tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "harness.cli", "run", "--method", "x", "--env", "point-robot"],
-                         capture_output=True, text=True, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, "-m", "harness.cli", "run", "--method", "x", "--env", "point-robot"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert out.returncode == 2 and out.stderr.startswith("harness: error: unknown method 'x'")

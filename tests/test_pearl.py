@@ -30,8 +30,11 @@ def agent():
 
 def _train_batch(agent) -> TrainBatch:
     spec = agent.data_spec
-    return TrainBatch(np.arange(spec.meta_batch), _batch(spec.meta_batch, spec.context_size, 2, 2),
-                      _batch(spec.meta_batch, spec.batch_size, 2, 2, seed=1))
+    return TrainBatch(
+        np.arange(spec.meta_batch),
+        _batch(spec.meta_batch, spec.context_size, 2, 2),
+        _batch(spec.meta_batch, spec.batch_size, 2, 2, seed=1),
+    )
 
 
 def _reached(agent, loss: torch.Tensor) -> set[str]:
@@ -40,7 +43,9 @@ def _reached(agent, loss: torch.Tensor) -> set[str]:
         for p in getattr(agent, n).parameters():
             p.grad = None
     loss.backward(retain_graph=True)
-    return {n for n in nets if any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(agent, n).parameters())}
+    return {
+        n for n in nets if any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(agent, n).parameters())
+    }
 
 
 def test_q_loss_reaches_encoder_and_q_only(agent) -> None:
@@ -65,8 +70,10 @@ def test_value_and_policy_losses_never_reach_the_encoder_or_targets(agent) -> No
 
 
 def test_update_steps_every_network_but_never_gives_targets_gradients(agent) -> None:
-    before = {n: [p.detach().clone() for p in getattr(agent, n).parameters()]
-              for n in ("encoder", "policy", "qf", "vf", "target_vf")}
+    before = {
+        n: [p.detach().clone() for p in getattr(agent, n).parameters()]
+        for n in ("encoder", "policy", "qf", "vf", "target_vf")
+    }
     stats = agent.update(_train_batch(agent))
     assert all(np.isfinite(v) for v in stats.values())
     for n, old in before.items():
@@ -78,13 +85,19 @@ def test_update_steps_every_network_but_never_gives_targets_gradients(agent) -> 
 def test_bellman_target_uses_reward_scale_and_stops_at_terminals(agent) -> None:
     from metacard.core.sac import bellman_target
 
-    y = bellman_target(torch.tensor([[1.0], [1.0]]), torch.tensor([[0.0], [1.0]]), torch.tensor([[10.0], [10.0]]), 5.0, 0.9)
+    y = bellman_target(
+        torch.tensor([[1.0], [1.0]]), torch.tensor([[0.0], [1.0]]), torch.tensor([[10.0], [10.0]]), 5.0, 0.9
+    )
     assert y.flatten().tolist() == pytest.approx([5.0 + 9.0, 5.0])
 
 
 def test_learned_temperature_trains_only_log_alpha_and_scales_the_entropy_terms() -> None:
-    cfg = resolve("pearl", "point-robot", budget="smoke",
-                  overrides={"algo.sac.learn_temperature": True, "algo.sac.init_temperature": 0.5})
+    cfg = resolve(
+        "pearl",
+        "point-robot",
+        budget="smoke",
+        overrides={"algo.sac.learn_temperature": True, "algo.sac.init_temperature": 0.5},
+    )
     agent = get_method("pearl").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
     batch = _train_batch(agent)
     _, z = agent.critic_losses(batch)

@@ -30,8 +30,7 @@ def _imports(path: Path) -> set[str]:
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_layers_import_downward_only(package: str) -> None:
     bad = {
-        str(p.relative_to(ROOT)): sorted(_imports(p) & set(FORBIDDEN[package]))
-        for p in (ROOT / package).rglob("*.py")
+        str(p.relative_to(ROOT)): sorted(_imports(p) & set(FORBIDDEN[package])) for p in (ROOT / package).rglob("*.py")
     }
     assert {k: v for k, v in bad.items() if v} == {}
 

@@ -20,14 +20,32 @@ SLOW_TOY = ["--set", "schedule.num_iterations=5", "--set", "schedule.num_train_s
 
 
 def _cli(mlflow_uri: str, ckpt: Path, *extra: str) -> list[str]:
-    return ["run", "--method", "pearl", "--env", "point-robot", "--seed", "0", "--budget", "smoke",
-            "--tracking-uri", mlflow_uri, "--checkpoint-dir", str(ckpt), "--no-progress", *extra]
+    return [
+        "run",
+        "--method",
+        "pearl",
+        "--env",
+        "point-robot",
+        "--seed",
+        "0",
+        "--budget",
+        "smoke",
+        "--tracking-uri",
+        mlflow_uri,
+        "--checkpoint-dir",
+        str(ckpt),
+        "--no-progress",
+        *extra,
+    ]
 
 
 def _history(client: MlflowClient, run_id: str) -> dict[str, list[tuple[int, float]]]:
     run = client.get_run(run_id)
-    return {k: [(m.step, m.value) for m in client.get_metric_history(run_id, k)]
-            for k in run.data.metrics if not k.startswith("time/")}
+    return {
+        k: [(m.step, m.value) for m in client.get_metric_history(run_id, k)]
+        for k in run.data.metrics
+        if not k.startswith("time/")
+    }
 
 
 def _only_run(client: MlflowClient, experiment: str = "metacard-bench"):
@@ -43,7 +61,13 @@ def test_run_is_tracked_with_tags_params_metrics_and_artifacts(mlflow_uri: str, 
     assert run.info.status == "FINISHED"
     tags = run.data.tags
     assert {k: tags[k] for k in ("method", "env", "suite", "seed", "budget", "variant")} == {
-        "method": "pearl", "env": "point-robot", "suite": "toy", "seed": "0", "budget": "smoke", "variant": "default"}
+        "method": "pearl",
+        "env": "point-robot",
+        "suite": "toy",
+        "seed": "0",
+        "budget": "smoke",
+        "variant": "default",
+    }
     assert len(tags["config_hash"]) == 16 and tags["git_sha"]
     assert run.data.params["algo.encoder.latent_dim"] == "5"
     assert run.data.params["schedule.num_iterations"] == "2"

@@ -18,9 +18,8 @@ from torch import Tensor
 
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
-from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
-from metacard.core.nets import MLP, EnsembleMLP, TanhGaussianPolicy
+from metacard.core.nets import MLP, EnsembleMLP
 from metacard.core.sac import Temperature, bellman_target, policy_loss, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
 
@@ -51,15 +50,8 @@ class PEARLActorLosses:
 class PEARLAgent(SetEncoderAgent):
     def __init__(self, cfg: PEARLConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg = cfg
-        self.latent_dim = cfg.encoder.latent_dim
-        self.data_spec = cfg.data.spec()
-        self.use_next_obs = cfg.encoder.use_next_obs
-        self.generator = generator
+        self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
         z, h = cfg.encoder.latent_dim, cfg.net.hidden
-        self.encoder = ProductOfGaussiansEncoder(
-            context_dim(obs_dim, act_dim, self.use_next_obs), z, cfg.encoder.hidden, cfg.encoder.information_bottleneck
-        )
-        self.policy = TanhGaussianPolicy(obs_dim + z, h, act_dim)
         self.qf = EnsembleMLP(2, obs_dim + act_dim + z, h, 1)
         self.vf = MLP(obs_dim + z, h, 1)
         self.target_vf = copy.deepcopy(self.vf).requires_grad_(False)

@@ -17,9 +17,7 @@ from torch import Tensor, nn
 
 from metacard.config import MetaCARDConfig
 from metacard.core.acting import SetEncoderAgent
-from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
-from metacard.core.nets import TanhGaussianPolicy
 from metacard.core.sac import Temperature, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
 from metacard.critic import ContextAwareCritic
@@ -60,15 +58,8 @@ class MetaCARDLosses:
 class MetaCARDAgent(SetEncoderAgent):
     def __init__(self, cfg: MetaCARDConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg = cfg
-        self.latent_dim = cfg.encoder.latent_dim
-        self.data_spec = cfg.data.spec()
-        self.use_next_obs = cfg.encoder.use_next_obs
-        self.generator = generator
+        self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
         z, h = cfg.encoder.latent_dim, cfg.net.hidden
-        self.encoder = ProductOfGaussiansEncoder(
-            context_dim(obs_dim, act_dim, self.use_next_obs), z, cfg.encoder.hidden, cfg.encoder.information_bottleneck
-        )
-        self.policy = TanhGaussianPolicy(obs_dim + z, h, act_dim)
         self.critic = ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z)
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy

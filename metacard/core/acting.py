@@ -10,9 +10,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from metacard.core.encoders import ProductOfGaussiansEncoder, context_features
+from metacard.core.config import EncoderConfig
+from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim, context_features
 from metacard.core.nets import TanhGaussianPolicy
-from metacard.core.types import Belief, TransitionBatch
+from metacard.core.types import Belief, DataSpec, TransitionBatch
 
 
 class SetEncoderAgent:
@@ -23,6 +24,28 @@ class SetEncoderAgent:
     use_next_obs: bool
     generator: torch.Generator
     """Training stream (z samples inside ``update``); acting draws come from ``reset``'s generator."""
+
+    def init_acting(
+        self,
+        encoder: EncoderConfig,
+        data: DataSpec,
+        hidden: tuple[int, ...],
+        obs_dim: int,
+        act_dim: int,
+        generator: torch.Generator,
+    ) -> None:
+        """Build the acting half every set-encoder method shares: q(z | c) and π(a | s, z)."""
+        self.latent_dim = encoder.latent_dim
+        self.data_spec = data
+        self.use_next_obs = encoder.use_next_obs
+        self.generator = generator
+        self.encoder = ProductOfGaussiansEncoder(
+            context_dim(obs_dim, act_dim, self.use_next_obs),
+            encoder.latent_dim,
+            encoder.hidden,
+            encoder.information_bottleneck,
+        )
+        self.policy = TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim)
 
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         self._act_rng = generator

@@ -21,10 +21,11 @@ def numpy_stream(root_seed: int, name: str) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(root_seed, spawn_key=_spawn_key(name))))
 
 
-def torch_stream(root_seed: int, name: str) -> torch.Generator:
-    """An independent CPU ``torch.Generator`` for stream ``name``."""
+def torch_stream(root_seed: int, name: str, device: torch.device | str = "cpu") -> torch.Generator:
+    """An independent ``torch.Generator`` on ``device`` for stream ``name`` (CPU and CUDA generators
+    seeded alike still draw different numbers: a run's numbers depend on its device)."""
     seed = int(np.random.SeedSequence(root_seed, spawn_key=_spawn_key(name)).generate_state(1, np.uint64)[0])
-    return torch.Generator().manual_seed(seed & 0x7FFF_FFFF_FFFF_FFFF)
+    return torch.Generator(device=device).manual_seed(seed & 0x7FFF_FFFF_FFFF_FFFF)
 
 
 def seed_torch_init(root_seed: int) -> None:

@@ -6,14 +6,18 @@ implements the `MetaAgent` acting calls. Methods subclass it and add ``update``.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from metacard.core.config import EncoderConfig
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim, context_features
 from metacard.core.nets import TanhGaussianPolicy
 from metacard.core.types import Belief, DataSpec, TransitionBatch
+
+M = TypeVar("M", bound=nn.Module)
 
 
 class SetEncoderAgent:
@@ -24,6 +28,8 @@ class SetEncoderAgent:
     use_next_obs: bool
     generator: torch.Generator
     """Training stream (z samples inside ``update``); acting draws come from ``reset``'s generator."""
+    device: torch.device
+    """The training generator's device: every network, optimiser state and tensor of the agent lives there."""
 
     def init_acting(
         self,
@@ -39,13 +45,20 @@ class SetEncoderAgent:
         self.data_spec = data
         self.use_next_obs = encoder.use_next_obs
         self.generator = generator
-        self.encoder = ProductOfGaussiansEncoder(
-            context_dim(obs_dim, act_dim, self.use_next_obs),
-            encoder.latent_dim,
-            encoder.hidden,
-            encoder.information_bottleneck,
+        self.device = generator.device
+        self.encoder = self.on_device(
+            ProductOfGaussiansEncoder(
+                context_dim(obs_dim, act_dim, self.use_next_obs),
+                encoder.latent_dim,
+                encoder.hidden,
+                encoder.information_bottleneck,
+            )
         )
-        self.policy = TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim)
+        self.policy = self.on_device(TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim))
+
+    def on_device(self, module: M) -> M:
+        """A network initialised on the CPU (the same weights on every device), moved to the agent's device."""
+        return module.to(self.device)
 
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         self._act_rng = generator
@@ -54,8 +67,8 @@ class SetEncoderAgent:
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.no_grad():
-            x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), self.z], dim=-1)
-            return self.policy(x, deterministic=deterministic, generator=self._act_rng).action.numpy()
+            x = torch.cat([torch.as_tensor(obs, dtype=torch.float32, device=self.device), self.z], dim=-1)
+            return self.policy(x, deterministic=deterministic, generator=self._act_rng).action.cpu().numpy()
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
@@ -72,7 +85,7 @@ class SetEncoderAgent:
         if not rows:
             return self.encoder.prior(1)
         with torch.no_grad():
-            return self.encoder.infer(torch.as_tensor(np.stack(rows))[None])
+            return self.encoder.infer(torch.as_tensor(np.stack(rows), device=self.device)[None])
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         for slot in slots:
@@ -82,10 +95,10 @@ class SetEncoderAgent:
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         with torch.no_grad():
             belief = self.encoder.infer(context_features(context, self.use_next_obs))
-            self.z[torch.as_tensor(slots, dtype=torch.long)] = belief.sample(self._act_rng)
+            self.z[torch.as_tensor(slots, dtype=torch.long, device=self.device)] = belief.sample(self._act_rng)
 
     def belief_mean(self) -> np.ndarray:
-        return torch.cat([self._online_belief(s).mean for s in range(len(self._context))]).numpy()
+        return torch.cat([self._online_belief(s).mean for s in range(len(self._context))]).cpu().numpy()
 
     def encode(self, context: TransitionBatch) -> tuple[Belief, Tensor]:
         """Training-time posterior [T, Z] and one reparameterised z per task [T, Z]."""

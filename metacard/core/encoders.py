@@ -51,8 +51,12 @@ class ProductOfGaussiansEncoder(nn.Module):
             warnings.filterwarnings("ignore", "Initializing zero-element tensors")
             self.net = MLP(in_dim, hidden, out)
 
+    @property
+    def device(self) -> torch.device:
+        return self.net.last.weight.device
+
     def prior(self, num_tasks: int) -> Belief:
-        z = torch.zeros(num_tasks, self.latent_dim)
+        z = torch.zeros(num_tasks, self.latent_dim, device=self.device)
         return Belief(z, torch.ones_like(z) if self.information_bottleneck else z.clone())
 
     def infer(self, context: Tensor) -> Belief:

@@ -105,7 +105,7 @@ class TanhGaussianPolicy(nn.Module):
         if deterministic:
             u = mean
         else:
-            u = mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            u = mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         normal_log_prob = -0.5 * ((u - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)
         # log(1 - tanh(u)^2), written stably as 2 (log 2 - u - softplus(-2u))
         squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))

@@ -60,6 +60,8 @@ class MetaAgent(Protocol):
 
     latent_dim: int
     data_spec: DataSpec
+    device: torch.device
+    """Where the agent's networks and tensors live: its training generator's device (docs/device.md)."""
 
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         """New tasks in all E slots: empty online context, z sampled from the prior.
@@ -90,8 +92,10 @@ class MetaAgent(Protocol):
     def belief_mean(self) -> np.ndarray:
         """Posterior means [E, Z] of the online context (the prior mean where it is empty)."""
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
-        """One gradient step; returns named scalar statistics (losses, Q means, ...)."""
+    def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
+        """One gradient step on a batch on ``device``; returns named statistics (losses, Q means, ...) as
+        0-dim tensors, or floats for config constants, without reading any tensor back to the host
+        (docs/device.md); the loop fetches them once per iteration."""
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers and generator states: enough to resume bit-identically."""
@@ -151,5 +155,6 @@ class OnPolicyAgent(MetaAgent, Protocol):
     def raw_actions(self) -> list[np.ndarray]:
         """Per slot, the Gaussian samples u [n_s, A] behind the actions of the n_s steps observed since ``reset``."""
 
-    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, float]:
-        """PPO (and, for variBAD, VAE) updates on freshly collected trials; named scalar statistics."""
+    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, Tensor | float]:
+        """PPO (and, for variBAD, VAE) updates on freshly collected trials (on ``device``); named statistics
+        as 0-dim tensors or floats, with no host sync inside (docs/device.md)."""

@@ -56,4 +56,4 @@ class Temperature(nn.Module):
 
     def loss(self, log_prob: Tensor) -> Tensor:
         """The temperature loss, or 0 when α_SAC is fixed."""
-        return temperature_loss(self.log_alpha, log_prob, self.target_entropy) if self.learn else torch.zeros(())
+        return temperature_loss(self.log_alpha, log_prob, self.target_entropy) if self.learn else log_prob.new_zeros(())

@@ -38,8 +38,9 @@ class TransitionBatch:
         return TransitionBatch(**{f.name: getattr(self, f.name).flatten(0, 1) for f in fields(self)})
 
     @staticmethod
-    def from_numpy(arrays: dict[str, np.ndarray]) -> TransitionBatch:
-        return TransitionBatch(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in arrays.items()})
+    def from_numpy(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu") -> TransitionBatch:
+        """One host→device copy per field."""
+        return TransitionBatch(**{k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in arrays.items()})
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class TrainBatch:
     independent context draw for methods that ask for it (CCM's positive pairs).
     """
 
-    task_ids: np.ndarray  # [T] indices into the train-task list
+    task_ids: Tensor  # [T] indices into the train-task list (long, on the batch's device)
     context: TransitionBatch  # [T, N, *]
     rl: TransitionBatch  # [T, B, *]
     context_extra: TransitionBatch | None = None  # [T, N, *]
@@ -66,7 +67,7 @@ class Belief:
 
     def sample(self, generator: torch.Generator | None = None) -> Tensor:
         """Reparameterised sample z ~ N(mean, var), differentiable in mean and var."""
-        eps = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype)
+        eps = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype, device=self.mean.device)
         return self.mean + self.var.sqrt() * eps
 
     def kl_to_standard_normal(self) -> Tensor:

@@ -18,6 +18,7 @@ from torch import Tensor
 
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
+from metacard.core.device import restore_generator
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
 from metacard.core.nets import MLP, EnsembleMLP
 from metacard.core.sac import Temperature, bellman_target, policy_loss, repeat_per_task, soft_update
@@ -53,12 +54,12 @@ class PEARLAgent(SetEncoderAgent):
         self.cfg = cfg
         self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
         z, h = cfg.encoder.latent_dim, cfg.net.hidden
-        self.qf = EnsembleMLP(2, obs_dim + act_dim + z, h, 1)
-        self.vf = MLP(obs_dim + z, h, 1)
+        self.qf = self.on_device(EnsembleMLP(2, obs_dim + act_dim + z, h, 1))
+        self.vf = self.on_device(MLP(obs_dim + z, h, 1))
         self.target_vf = copy.deepcopy(self.vf).requires_grad_(False)
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
-        self.temperature = Temperature(sac.init_temperature, sac.learn_temperature, target_entropy)
+        self.temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
         lr = cfg.net.lr
         self.optimizers = {
             name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr)
@@ -81,7 +82,7 @@ class PEARLAgent(SetEncoderAgent):
         kl = (
             self.cfg.encoder.kl_weight * belief.kl_to_standard_normal().sum()
             if self.cfg.encoder.information_bottleneck
-            else torch.zeros(())
+            else torch.zeros((), device=self.device)
         )
         stats = belief.diagnostics() if self.cfg.encoder.information_bottleneck else {}
         return PEARLCriticLosses(q_loss, kl, q_pred.mean().detach(), stats), z
@@ -97,21 +98,22 @@ class PEARLAgent(SetEncoderAgent):
         pol = policy_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
         return PEARLActorLosses(v_loss, pol, self.temperature.loss(pi.log_prob), pi.log_prob.mean().detach())
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor]:
         # oyster's order: the encoder and Q step on (KL + Q loss); then V, its target and the
         # policy step, with the new-action Q values taken from the just-updated Q networks.
         critic, z = self.critic_losses(batch)
         self._step(("encoder", "qf"), critic.q + critic.kl)
         actor = self.actor_step(batch.rl.flat().obs, z.detach())
+        # 0-dim tensors, left on the device: the loop fetches an iteration's sums at once (docs/device.md)
         return {
-            "loss/q": critic.q.item(),
-            "loss/kl": critic.kl.item(),
-            "loss/v": actor.v.item(),
-            "loss/policy": actor.policy.item(),
-            "q_mean": critic.q_mean.item(),
-            "log_pi_mean": actor.log_pi_mean.item(),
-            "alpha": self.temperature.value.item(),
-            **{k: v.item() for k, v in critic.encoder_stats.items()},
+            "loss/q": critic.q.detach(),
+            "loss/kl": critic.kl.detach(),
+            "loss/v": actor.v.detach(),
+            "loss/policy": actor.policy.detach(),
+            "q_mean": critic.q_mean,
+            "log_pi_mean": actor.log_pi_mean,
+            "alpha": self.temperature.value,
+            **critic.encoder_stats,
         }
 
     def actor_step(self, obs: Tensor, z_bar: Tensor) -> PEARLActorLosses:
@@ -139,11 +141,13 @@ class PEARLAgent(SetEncoderAgent):
         return {"nets": nets, "optimizers": opts, "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from a state on any device (checkpoints load onto the CPU): module and Adam states are
+        copied to the parameters' device, the generator is set or, from another device type, reseeded."""
         for n, s in state["nets"].items():
             getattr(self, n).load_state_dict(s)
         for n, s in state["optimizers"].items():
             self.optimizers[n].load_state_dict(copy.deepcopy(s))  # Adam would alias the source's moment tensors
-        self.generator.set_state(state["generator"])
+        restore_generator(self.generator, state["generator"])
 
 
 METHOD = MethodSpec(

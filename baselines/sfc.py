@@ -88,9 +88,9 @@ class SFCAgent(PEARLAgent):
         z, h, d = cfg.encoder.latent_dim, cfg.net.hidden, cfg.feature_dim
         # φ and w meet in a product: rlkit's ±3e-3 last layers would start both at the saddle φᵀw ≈ 0
         product_init = 1.0 / math.sqrt(h[-1])
-        self.phi = MLP(2 * obs_dim + act_dim, h, d, last_init=product_init)
-        self.w = MLP(z, h, d, last_init=product_init)
-        self.psi = MLP(obs_dim + act_dim + z, h, d)
+        self.phi = self.on_device(MLP(2 * obs_dim + act_dim, h, d, last_init=product_init))
+        self.w = self.on_device(MLP(z, h, d, last_init=product_init))
+        self.psi = self.on_device(MLP(obs_dim + act_dim + z, h, d))
         self.target_psi = copy.deepcopy(self.psi).requires_grad_(False)
         self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=cfg.net.lr) for n in SF_NETS})
 
@@ -113,7 +113,7 @@ class SFCAgent(PEARLAgent):
             encoder = encoder + q_loss
         return SFCFeatureLosses(l_r, l_psi, encoder)
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor]:
         # PEARL's step with the encoder's loss replaced: one z for every loss; the encoder, Q, φ,
         # w and ψ step together, each on its own loss; then PEARL's V, target-V, policy (and temperature) steps.
         critic, z = self.critic_losses(batch)
@@ -135,7 +135,7 @@ class SFCAgent(PEARLAgent):
             "alpha": self.temperature.value,
             **critic.encoder_stats,
         }
-        return {k: v.item() for k, v in stats.items()}
+        return {k: v.detach() for k, v in stats.items()}  # on the device, as PEARL's
 
     def _step_routes(self, routes: dict[tuple[str, ...], Tensor]) -> None:
         """Backward each loss into its networks only (gradients accumulate per network), then step them all."""

@@ -87,7 +87,7 @@ def bilinear_logits(z_a: Tensor, z_k: Tensor, w: Tensor) -> Tensor:
 def own_task_cross_entropy(logits: Tensor) -> Tensor:
     """−log softmax(logits)[own task] for logits [T, ..., T] whose row t belongs to task t: [T, ...]."""
     t = logits.shape[0]
-    own = torch.arange(t).view(t, *([1] * (logits.dim() - 1)))
+    own = torch.arange(t, device=logits.device).view(t, *([1] * (logits.dim() - 1)))
     return -logits.log_softmax(dim=-1).gather(-1, own.expand(*logits.shape[:-1], 1)).squeeze(-1)
 
 
@@ -134,7 +134,7 @@ class CCMAgent(PEARLAgent):
         self.cfg: CCMConfig = cfg
         self.data_spec = cfg.data.spec(num_context_draws=2)  # CCM's positive pairs
         self.key_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
-        self.score = BilinearScore(cfg.encoder.latent_dim)
+        self.score = self.on_device(BilinearScore(cfg.encoder.latent_dim))
         self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=cfg.net.lr)
         # The exploration agent is PEARL's SAC again (official: qf1_exp, qf2_exp, vf_exp, policy_exp),
         # reading z from our encoder and never training it.
@@ -148,8 +148,8 @@ class CCMAgent(PEARLAgent):
         super().reset(num_envs, generator)
         self._episodes = np.zeros(num_envs, np.int64)
         # running product-of-Gaussians statistics of the online context (Σ precision, Σ precision · mean)
-        self._precision = torch.zeros(num_envs, self.latent_dim)
-        self._weighted_mean = torch.zeros(num_envs, self.latent_dim)
+        self._precision = torch.zeros(num_envs, self.latent_dim, device=self.device)
+        self._weighted_mean = torch.zeros(num_envs, self.latent_dim, device=self.device)
 
     def exploring(self) -> np.ndarray:
         """[E] bool: slots acting with the exploration policy."""
@@ -164,8 +164,10 @@ class CCMAgent(PEARLAgent):
         explore = self.exploring()
         if explore.any():
             with torch.no_grad():
-                x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), self.exploration_z()], dim=-1)
-                a_exp = self.explorer.policy(x, deterministic=deterministic, generator=self._act_rng).action.numpy()
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+                x = torch.cat([obs_t, self.exploration_z()], dim=-1)
+                pi = self.explorer.policy(x, deterministic=deterministic, generator=self._act_rng)
+                a_exp = pi.action.cpu().numpy()
             action = np.where(explore[:, None], a_exp, action)
         return action
 
@@ -175,11 +177,12 @@ class CCMAgent(PEARLAgent):
         super().observe(obs, act, rew, next_obs, active)
         slots = np.flatnonzero(active & self.exploring())
         if len(slots):  # z_prev changes with every transition (official: the context is re-encoded each step)
-            rows = torch.as_tensor(np.stack([self._context[s][-1] for s in slots]))
+            rows = torch.as_tensor(np.stack([self._context[s][-1] for s in slots]), device=self.device)
+            index = torch.as_tensor(slots, device=self.device)
             with torch.no_grad():
                 mean, precision = self.row_factors(rows)
-            self._precision[slots] += precision
-            self._weighted_mean[slots] += precision * mean
+            self._precision[index] += precision
+            self._weighted_mean[index] += precision * mean
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         super().end_episode(slots, infer)
@@ -212,7 +215,7 @@ class CCMAgent(PEARLAgent):
     def contrastive_losses(self, z_anchor: Tensor, keys: Tensor) -> CCMContrastiveLosses:
         """Positives: the two context draws of one task; negatives: the other tasks of the meta-batch."""
         logits = self.score(z_anchor, keys)  # [T, T]
-        accuracy = (logits.argmax(-1) == torch.arange(len(logits))).float().mean()
+        accuracy = (logits.argmax(-1) == torch.arange(len(logits), device=logits.device)).float().mean()
         return CCMContrastiveLosses(self.cfg.contrastive_weight * info_nce(logits), accuracy)
 
     def prefix_latents(self, context_rows: Tensor, new_rows: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
@@ -242,11 +245,14 @@ class CCMAgent(PEARLAgent):
         against the key encoder's z of the meta-batch's tasks (``keys`` [T, Z]).
         """
         t, n, b = batch.context.num_tasks, batch.context.size, batch.rl.size
-        k = torch.randint(0, n, (t, b), generator=self.generator)
-        z_prev, z_new = self.prefix_latents(
-            context_features(batch.context, self.use_next_obs), context_features(batch.rl, self.use_next_obs), k
-        )
-        r_int = information_gain(self.score, z_prev, z_new, keys)  # [T, B]
+        k = torch.randint(0, n, (t, b), generator=self.generator, device=self.device)
+        # fp32 even under bf16 autocast (#10): r_int is a difference of two nearly equal cross-entropies
+        # that bf16's 8-bit mantissa rounds to 0, and z_prev must match the fp32 one acting computes
+        with torch.autocast(self.device.type, enabled=False):
+            z_prev, z_new = self.prefix_latents(
+                context_features(batch.context, self.use_next_obs), context_features(batch.rl, self.use_next_obs), k
+            )
+            r_int = information_gain(self.score, z_prev, z_new, keys.float())  # [T, B]
         return IntrinsicReward(z_prev.flatten(0, 1), z_new.flatten(0, 1), r_int.reshape(-1, 1))
 
     def exploration_q_loss(self, batch: TrainBatch, ir: IntrinsicReward) -> Tensor:
@@ -260,7 +266,7 @@ class CCMAgent(PEARLAgent):
         return (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
 
     # ---- one gradient step ----------------------------------------------------------------------
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         self.num_updates += 1
         if self.num_updates <= self.cfg.pretrain_steps:
             return self._pretrain_step(batch)
@@ -298,23 +304,24 @@ class CCMAgent(PEARLAgent):
             "explore/alpha": self.explorer.temperature.value,
             "explore/intrinsic_reward": ir.r_int.mean(),
         }
-        return {**{k: v.item() for k, v in stats.items()}, "phase/pretrain": 0.0}
+        # on the device, as PEARL's; the phase is known on the host
+        return {**{k: v.detach() for k, v in stats.items()}, "phase/pretrain": 0.0}
 
-    def _pretrain_step(self, batch: TrainBatch) -> dict[str, float]:
+    def _pretrain_step(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         """Contrastive-only update (official `_pre_take_step`): InfoNCE, plus kl_weight/10 · KL with the bottleneck."""
         belief, z_task = self.encode(batch.context)
         con = self.contrastive_losses(z_task, self.keys(batch))
         kl = (
             self.cfg.encoder.kl_weight / 10 * belief.kl_to_standard_normal().sum()
             if self.cfg.encoder.information_bottleneck
-            else torch.zeros(())
+            else torch.zeros((), device=self.device)
         )
         self._step(("encoder", "score"), con.nce + kl)
         soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
         return {
-            "loss/contrastive": con.nce.item(),
-            "loss/kl": kl.item(),
-            "contrastive_accuracy": con.accuracy.item(),
+            "loss/contrastive": con.nce.detach(),
+            "loss/kl": kl.detach(),
+            "contrastive_accuracy": con.accuracy,
             "phase/pretrain": 1.0,
         }
 

@@ -170,6 +170,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_store(r, "metacard-bench")
     r.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"), help="checkpoints and run locks")
     r.add_argument("--threads", type=int, default=1, help="torch threads for this run")
+    _add_device(r, "this run")
     r.add_argument(
         "--fresh", action="store_true", help="ignore an existing checkpoint or finished run; start a new run"
     )
@@ -196,6 +197,22 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     return p
+
+
+def _add_device(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--device",
+        default="cpu",
+        metavar="{auto,cpu,cuda,cuda:N}",
+        help=f"where {what} trains; auto: the first CUDA device, else the CPU; not part of the config hash,"
+        " so a run resumes on another device (docs/device.md)",
+    )
+    p.add_argument(
+        "--precision",
+        default="fp32",
+        choices=("fp32", "bf16"),
+        help="bf16: autocast of the SAC-family updates (fp32 master weights); part of the config hash",
+    )
 
 
 def _add_set(p: argparse.ArgumentParser, what: str) -> None:
@@ -312,14 +329,14 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         overrides = load_preset(args.preset, args.presets_dir, method=args.method)
     overrides.update(_parse_set(args.set))
-    cfg = resolve(args.method, args.env, args.seed, args.budget, args.variant, overrides, args.threads)
+    cfg = resolve(args.method, args.env, args.seed, args.budget, args.variant, overrides, args.threads, args.precision)
     if args.print_config:
         print(config_document(cfg))
         return 0
     if args.dry_run:
         print(_dry_run(cfg))
         return 0
-    opts = RunOptions(uri, args.experiment, args.checkpoint_dir, args.fresh, _progress(args))
+    opts = RunOptions(uri, args.experiment, args.checkpoint_dir, args.fresh, _progress(args), device=args.device)
     out = run(cfg, opts)
     if out.status == "reused":
         print(f"already finished: MLflow run {out.run_id} (same config hash {cfg.config_hash}); --fresh reruns it")
@@ -464,6 +481,7 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
     _add_set(s, "override for every cell")
     s.add_argument("--fresh", action="store_true", help="retrain every cell even if an identical run finished")
     s.add_argument("--tsne-trials", type=int, default=20, help="tsne: protocol trials (points) per test task")
+    _add_device(s, "every cell")
     _add_progress(s, "a line per finished cell and per t-SNE run")
 
 
@@ -488,6 +506,8 @@ def _study(args: argparse.Namespace) -> int:
         fresh=args.fresh,
         tsne_trials=args.tsne_trials,
         progress=_progress(args),
+        device=args.device,
+        precision=args.precision,
     )
     try:
         result = run_study(args.study, opts)

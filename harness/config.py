@@ -18,6 +18,7 @@ from harness.protocol import ProtocolConfig
 from harness.registry import get_method
 from harness.suites import SuiteOptions, suite_kind, task_changes
 from metacard.core.config import check, flatten, json_hash, to_json, with_overrides
+from metacard.core.device import PRECISIONS
 
 DEFAULT_HORIZON = {"metaworld-ml1": 150, "mujoco": 200, "toy": 20}
 
@@ -37,10 +38,18 @@ class RunConfig:
     suite: SuiteOptions
     threads: int = 1
     """torch intra-op threads for this run (one per run; run seeds in parallel processes)."""
+    precision: str = "fp32"
+    """fp32, or bf16 autocast of the SAC-family updates (docs/device.md); it changes the numbers, so it is
+    in the config hash, while the device (`harness.run.RunOptions.device`) is not."""
 
     def __post_init__(self) -> None:
         check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         check(1 <= self.threads <= 256, f"threads must be in [1, 256], got {self.threads}")
+        check(self.precision in PRECISIONS, f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
+        check(
+            self.precision == "fp32" or get_method(self.method).family == "off-policy",
+            f"precision {self.precision} is for the SAC-family updates; {self.method} (on-policy PPO) runs in fp32",
+        )
 
     @property
     def horizon(self) -> int:
@@ -63,6 +72,7 @@ def resolve(
     variant: str = "default",
     overrides: dict[str, Any] | None = None,
     threads: int = 1,
+    precision: str = "fp32",
 ) -> RunConfig:
     """Build the full config of one run; every bad value raises ``ValueError`` with a one-line reason."""
     spec = get_method(method)
@@ -86,6 +96,7 @@ def resolve(
         protocol=protocol_for(kind, budget, rows),
         suite=with_overrides(suite_options_for(budget, rows), dict(spec.suite_overrides)),
         threads=threads,
+        precision=precision,
     )
     cfg = with_overrides(cfg, overrides or {})
     if (

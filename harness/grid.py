@@ -61,6 +61,7 @@ def expand(
     variants: Sequence[str] = (DEFAULT_VARIANT,),
     overrides: Mapping[str, Any] | None = None,
     threads: int = 1,
+    precision: str = "fp32",
 ) -> list[Cell]:
     """Cells in the order methods, then envs, then seeds, then variants (innermost).
 
@@ -72,7 +73,7 @@ def expand(
         for kind, values in (("method", methods), ("env", envs), ("seed", seeds), ("variant", variants))
     )
     cells = [
-        Cell(resolve(method, env, seed, budget, variant, dict(overrides or {}), threads))
+        Cell(resolve(method, env, seed, budget, variant, dict(overrides or {}), threads, precision))
         for method in methods
         for env in envs
         for seed in seeds

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch
 
 from harness.collect import rollout
 from harness.config import RunConfig
@@ -21,12 +22,14 @@ from harness.schedule import IterationLog
 from harness.suites.base import TaskSuite
 from harness.vec_env import VecMetaEnv
 from metacard.core.buffers import MultiTaskReplay
+from metacard.core.device import add_stats, autocast, fetch_means, restore_generator
 from metacard.core.protocols import MetaAgent
 from metacard.core.seeding import numpy_stream, torch_stream
-from metacard.core.types import TrainBatch, TransitionBatch
+from metacard.core.types import TrainBatch
 
-NUMPY_STREAMS = ("collect", "replay", "tasks", "eval")
-TORCH_STREAMS = ("collect_act", "eval_act")
+NUMPY_STREAMS = ("collect", "tasks", "eval")
+TORCH_STREAMS = ("collect_act", "collect_context", "eval_act", "replay")
+"""On the agent's device: replay and context draws never leave it (issue #10)."""
 
 
 class OffPolicyTrainer:
@@ -44,11 +47,12 @@ class OffPolicyTrainer:
         n_eval = max(self._eval_tasks("train"), self._eval_tasks("test"), key=len)
         slots = max(sch.num_tasks_sample, min(n_train, 10), len(n_eval))
         self.vec = VecMetaEnv([probe] + [suite.make_env() for _ in range(slots - 1)], cfg.horizon)
-        self.rl_buffer = MultiTaskReplay(n_train, obs_dim, act_dim, sch.replay_capacity)
-        self.enc_buffer = MultiTaskReplay(n_train, obs_dim, act_dim, sch.replay_capacity)
+        self.device = agent.device
+        self.rl_buffer = MultiTaskReplay(n_train, obs_dim, act_dim, sch.replay_capacity, self.device)
+        self.enc_buffer = MultiTaskReplay(n_train, obs_dim, act_dim, sch.replay_capacity, self.device)
         self.replay_return = ReplayReturn(n_train, cfg.algo.sac.reward_scale, cfg.algo.sac.discount)
         self.rngs = {n: numpy_stream(cfg.seed, n) for n in NUMPY_STREAMS}
-        self.generators = {n: torch_stream(cfg.seed, n) for n in TORCH_STREAMS}
+        self.generators = {n: torch_stream(cfg.seed, n, self.device) for n in TORCH_STREAMS}
         self.iteration = 0  # completed iterations
         self.env_steps = 0
 
@@ -66,8 +70,8 @@ class OffPolicyTrainer:
 
         def between(slots: np.ndarray, _done: np.ndarray) -> None:
             if posterior:  # z from the posterior of a context drawn from the task's encoder buffer
-                ctx = self.enc_buffer.sample(task_ids[slots], spec.context_size, rng)
-                self.agent.condition(slots, TransitionBatch.from_numpy(ctx))
+                ctx = self.enc_buffer.sample(task_ids[slots], spec.context_size, self.generators["collect_context"])
+                self.agent.condition(slots, ctx)
             else:
                 self.agent.end_episode(slots, infer=False)
 
@@ -81,11 +85,12 @@ class OffPolicyTrainer:
             min_steps=num_steps,
             between_episodes=between,
         )
-        for t, data, eps in zip(task_ids, out.transitions, out.episodes):
-            self.rl_buffer.add(int(t), data)
-            self.replay_return.add(int(t), data["rew"], [ep.length for ep in eps])
-            if to_encoder:
-                self.enc_buffer.add(int(t), data)
+        ids = [int(t) for t in task_ids]
+        self.rl_buffer.add_many(ids, out.transitions)  # one host→device copy per buffer and phase
+        if to_encoder:
+            self.enc_buffer.add_many(ids, out.transitions)
+        for t, data, eps in zip(ids, out.transitions, out.episodes):
+            self.replay_return.add(t, data["rew"], [ep.length for ep in eps])
         self.env_steps += out.num_steps
 
     def collect_iteration(self) -> None:
@@ -104,22 +109,22 @@ class OffPolicyTrainer:
 
     # ---- learning ---------------------------------------------------------------------------
     def sample_batch(self) -> TrainBatch:
-        spec, rng = self.agent.data_spec, self.rngs["replay"]
-        task_ids = rng.integers(0, len(self.suite.train_tasks), spec.meta_batch)
-        context = TransitionBatch.from_numpy(self.enc_buffer.sample(task_ids, spec.context_size, rng))
-        rl = TransitionBatch.from_numpy(self.rl_buffer.sample(task_ids, spec.batch_size, rng))
-        extra = None
-        if spec.num_context_draws > 1:
-            extra = TransitionBatch.from_numpy(self.enc_buffer.sample(task_ids, spec.context_size, rng))
+        """Tasks and transitions drawn on the device, from the device's storage: no host round trip."""
+        spec, g = self.agent.data_spec, self.generators["replay"]
+        task_ids = torch.randint(0, len(self.suite.train_tasks), (spec.meta_batch,), generator=g, device=self.device)
+        context = self.enc_buffer.sample(task_ids, spec.context_size, g)
+        rl = self.rl_buffer.sample(task_ids, spec.batch_size, g)
+        extra = self.enc_buffer.sample(task_ids, spec.context_size, g) if spec.num_context_draws > 1 else None
         return TrainBatch(task_ids, context, rl, extra)
 
     def train_iteration(self) -> dict[str, float]:
-        sums: dict[str, float] = {}
+        """``num_train_steps_per_itr`` updates; their statistics are summed on the device and fetched once."""
+        sums: dict[str, torch.Tensor | float] = {}
         n = self.cfg.schedule.num_train_steps_per_itr
-        for _ in range(n):
-            for k, v in self.agent.update(self.sample_batch()).items():
-                sums[k] = sums.get(k, 0.0) + v
-        return {f"train/{k}": v / n for k, v in sums.items()}
+        with autocast(self.device, self.cfg.precision):
+            for _ in range(n):
+                add_stats(sums, self.agent.update(self.sample_batch()))
+        return fetch_means(sums, n, prefix="train/")
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self) -> dict[str, EvalResult]:
@@ -174,7 +179,7 @@ class OffPolicyTrainer:
         for n, s in state["rngs"].items():
             self.rngs[n].bit_generator.state = s
         for n, s in state["generators"].items():
-            self.generators[n].set_state(s)
+            restore_generator(self.generators[n], s)
 
     def total_env_steps(self) -> int:
         """Training env steps of the whole run (episodes are finished, so a lower bound)."""

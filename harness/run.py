@@ -36,6 +36,7 @@ from harness.suites import make_suite, suite_kind
 from harness.tracking import Tracker, git_sha
 from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json
+from metacard.core.device import configure_matmul, resolve_device, uses_tf32
 from metacard.core.seeding import seed_torch_init, torch_stream
 
 LOCK_NAME = "run.lock"
@@ -57,6 +58,9 @@ class RunOptions:
     """Called after every logged iteration (Optuna reports and prunes here; raising stops the run as FAILED)."""
     wait_for_lock: bool = False
     """If another process runs this config, wait for it to end (then reuse or resume) instead of refusing."""
+    device: str = "cpu"
+    """auto, cpu, cuda or cuda:N (docs/device.md): logged as a param and tag, not part of the config hash,
+    so a checkpoint resumes on another device."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,11 @@ def _tags(cfg: RunConfig) -> dict[str, str]:
     }
 
 
+def _device_tags(device: torch.device, cfg: RunConfig) -> dict[str, str]:
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    return {"device": str(device), "device_name": name, "tf32": str(uses_tf32(device, cfg.precision)).lower()}
+
+
 class RunBusyError(RuntimeError):
     """Another live process holds this run's lock (the same config in the same experiment and checkpoint folder)."""
 
@@ -107,8 +116,13 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     is held for the whole run; a second identical command raises `RunBusyError` without touching
     anything, unless ``opts.wait_for_lock``.
     """
+    device = resolve_device(opts.device)  # an unavailable device fails here, before the store is touched
     torch.set_num_threads(cfg.threads)
-    torch.use_deterministic_algorithms(True)
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
+    else:  # CUDA: same seed, close numbers; bit-identity would cost cuBLAS workspaces and slow scatter kernels
+        torch.use_deterministic_algorithms(False)
+    configure_matmul(device, cfg.precision)
     tracker = Tracker(opts.tracking_uri, opts.experiment)
     if not opts.fresh and (done := tracker.find_finished(cfg.config_hash)):
         return RunOutcome(done, "reused", {})
@@ -124,12 +138,14 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     except OSError as e:
         raise CheckpointError(f"cannot lock the run in checkpoint folder {folder}: {e.strerror or e}") from None
     try:
-        return _run_locked(cfg, opts, tracker, folder / checkpoint.FILE_NAME)
+        return _run_locked(cfg, opts, tracker, folder / checkpoint.FILE_NAME, device)
     finally:
         lock.release()
 
 
-def _run_locked(cfg: RunConfig, opts: RunOptions, tracker: Tracker, ckpt_path: Path) -> RunOutcome:
+def _run_locked(
+    cfg: RunConfig, opts: RunOptions, tracker: Tracker, ckpt_path: Path, device: torch.device
+) -> RunOutcome:
     # re-checked under the lock: the process that held it may just have finished this config
     if not opts.fresh and (done := tracker.find_finished(cfg.config_hash)):
         return RunOutcome(done, "reused", {})
@@ -144,7 +160,7 @@ def _run_locked(cfg: RunConfig, opts: RunOptions, tracker: Tracker, ckpt_path: P
     spec = get_method(cfg.method)
     probe = suite.make_env()
     seed_torch_init(cfg.seed)
-    agent = spec.build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(cfg.seed, "train"))
+    agent = spec.build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(cfg.seed, "train", device))
     probe.close()
     trainer = make_trainer(cfg, suite, agent)
     try:
@@ -157,10 +173,11 @@ def _run_locked(cfg: RunConfig, opts: RunOptions, tracker: Tracker, ckpt_path: P
                 tracker.end(meta.run_id, "KILLED", reason)
                 raise CheckpointError(f"{reason}; the run stays KILLED; rerun with --fresh") from None
             tracker.resume(meta.run_id)
+            tracker.set_tags(_device_tags(device, cfg))  # the device it resumed on (may differ from the first)
         else:
             _end_orphans(tracker, cfg, ckpt_path)
-            tags = {**_tags(cfg), CHECKPOINT_TAG: str(ckpt_path.resolve()), **opts.tags}
-            tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", tags, cfg.params())
+            tags = {**_tags(cfg), **_device_tags(device, cfg), CHECKPOINT_TAG: str(ckpt_path.resolve()), **opts.tags}
+            tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", tags, {**cfg.params(), "device": str(device)})
             # iteration 0 before any training: a kill from here on leaves a resumable run, never an orphan
             _save(cfg, tracker, trainer, ckpt_path)
             tracker.log_dict(json.loads(to_json(cfg)), "config.json")

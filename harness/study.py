@@ -81,6 +81,10 @@ class StudyOptions:
     """Retrain every cell even if an identical run finished (and recompute t-SNE latents)."""
     tsne_trials: int = 20
     """tsne: independent protocol trials per test task, i.e. latent points per task."""
+    device: str = "cpu"
+    """Where every cell trains (docs/device.md); not part of the cells' config hashes."""
+    precision: str = "fp32"
+    """fp32 or bf16 (SAC-family updates; on-policy cells refuse bf16); part of the cells' config hashes."""
     tsne_tasks: int = 10
     """tsne: test tasks embedded (the first ones of the suite's test list)."""
     bootstrap_reps: int = 2000
@@ -172,14 +176,18 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
     scheduler) before any cell runs; a failing cell or an unrenderable figure is recorded instead.
     """
     from harness.run import RunOptions
+    from metacard.core.device import resolve_device
 
     start = time.perf_counter()
+    resolve_device(opts.device)  # an unavailable device is one error for the study, not one per cell
     plan = make_plan(study, opts)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per download otherwise
     uri = absolute_tracking_uri(opts.tracking_uri or default_tracking_uri())
     cells = _expand(plan, opts)
     executor = make_executor(opts.workers, opts.scheduler)
-    run_opts = RunOptions(uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False)
+    run_opts = RunOptions(
+        uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False, device=opts.device
+    )
     results = run_grid(cells, run_opts, executor, print_progress(len(cells)) if opts.progress else None)
 
     files, errors = _render_tables(uri, plan, opts)
@@ -208,7 +216,7 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
 def _expand(plan: Plan, opts: StudyOptions) -> list[Cell]:
     """The grid's cells; when a study of several methods is refused, the error names the method that
     refused it (a ``--set`` key only some methods have said nothing about which one; issue #15)."""
-    rest = (plan.envs, plan.seeds, opts.budget, plan.variants, opts.overrides)
+    rest = (plan.envs, plan.seeds, opts.budget, plan.variants, opts.overrides, 1, opts.precision)
     try:
         return expand(plan.methods, *rest)
     except ValueError:

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from metacard.config import BETA_MAX, MetaCARDConfig
 from metacard.core.acting import SetEncoderAgent
+from metacard.core.device import restore_generator
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
 from metacard.core.sac import Temperature, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
@@ -68,10 +69,10 @@ class MetaCARDAgent(SetEncoderAgent):
         self.cfg = cfg
         self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
         z, h = cfg.encoder.latent_dim, cfg.net.hidden
-        self.critic = ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z)
+        self.critic = self.on_device(ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z))
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
-        self._temperature = Temperature(sac.init_temperature, sac.learn_temperature, target_entropy)
+        self._temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
         self.log_alpha = self._temperature.log_alpha
         # one Adam over every trained group (Adam is per-parameter, so this equals one optimiser per
         # network) with the fused kernel (~3x faster on CPU); ψ̄ only moves by Polyak averaging
@@ -84,7 +85,7 @@ class MetaCARDAgent(SetEncoderAgent):
             fused=True,
         )
         self.num_updates = 0  # drives `diagnostics_every`
-        self.encoder_grad_norms = torch.zeros(len(GRAD_TERMS))  # the last measured, held in between
+        self.encoder_grad_norms = torch.zeros(len(GRAD_TERMS), device=self.device)  # the last measured, held between
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameters by the paper's names: encoder g, policy π, φ, w, f, h, ψ, ψ̄ and log α_SAC."""
@@ -115,7 +116,7 @@ class MetaCARDAgent(SetEncoderAgent):
             l_aux = auxiliary_loss(phi_next_pred, phi_next, critic.predict_action(phi_obs, phi_next), rl.act)
         else:  # the paper's φ(s, a, s') for reward-only families, trained by L_r alone
             phi_next = critic.transition_features(rl.obs, rl.act, rl.next_obs)
-            l_aux = torch.zeros(())
+            l_aux = rl.rew.new_zeros(())
         l_r = reward_loss(phi_next, w, sac.reward_scale * rl.rew)  # r is the scaled reward throughout
         l_dyn = dynamics_loss(l_r, l_aux, cfg.lam)
 
@@ -151,7 +152,7 @@ class MetaCARDAgent(SetEncoderAgent):
 
         # Eq. 15
         bottleneck = cfg.encoder.information_bottleneck
-        kl_per_task = belief.kl_to_standard_normal() if bottleneck else torch.zeros(len(z_task))
+        kl_per_task = belief.kl_to_standard_normal() if bottleneck else z_task.new_zeros(len(z_task))
         kl = cfg.encoder.kl_weight * reduce_kl(kl_per_task, cfg.kl_reduction)
         l_enc = encoder_loss(l_q, kl_per_task, l_card, cfg.encoder.kl_weight, cfg.beta, cfg.kl_reduction)
         stats = {**(belief.diagnostics() if bottleneck else {}), **_psi_error_split(psi.detach(), psi_hat, w_bar)}
@@ -185,7 +186,7 @@ class MetaCARDAgent(SetEncoderAgent):
             "weight/lambda_env_units": lam / c2,
         }
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         """One gradient step, Algorithm 1 lines 9–14. Every loss is computed on the same z and the
         same parameters, each is back-propagated into its own networks only, then all step."""
         losses = self.losses(batch)  # line 9: z ~ g_η(z | c), and every loss below on it
@@ -220,8 +221,8 @@ class MetaCARDAgent(SetEncoderAgent):
         }
         if every:
             named |= {f"grad/encoder/{t}": self.encoder_grad_norms[i] for i, t in enumerate(GRAD_TERMS)}
-        values = torch.stack([v.detach().reshape(()).float() for v in named.values()]).tolist()  # one host sync
-        return dict(zip(named, values)) | self.effective_weights()
+        # 0-dim device tensors: the loop sums them and fetches once per iteration (docs/device.md)
+        return {k: v.detach().reshape(()) for k, v in named.items()} | self.effective_weights()
 
     def _encoder_grad_norms(self, losses: MetaCARDLosses) -> Tensor:
         """‖∇_η term‖₂ over the encoder's parameters for each of `GRAD_TERMS`, as they enter Eq. 15
@@ -233,7 +234,7 @@ class MetaCARDAgent(SetEncoderAgent):
         norms = []
         for term, used in zip(terms, in_loss):
             if not (used and term.requires_grad):
-                norms.append(torch.zeros(()))
+                norms.append(term.new_zeros(()))
                 continue
             grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
             norms.append(torch.stack([g.pow(2).sum() for g in grads if g is not None]).sum().sqrt())
@@ -264,9 +265,10 @@ class MetaCARDAgent(SetEncoderAgent):
             self.log_alpha.copy_(state["log_alpha"])
         # Adam adopts same-dtype state tensors as they are: copy so two agents never share moments
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-        self.generator.set_state(state["generator"])
+        restore_generator(self.generator, state["generator"])
         self.num_updates = int(state.get("num_updates", 0))  # older checkpoints: diagnostics restart
-        self.encoder_grad_norms = state.get("encoder_grad_norms", torch.zeros(len(GRAD_TERMS))).clone()
+        norms = state.get("encoder_grad_norms", torch.zeros(len(GRAD_TERMS)))
+        self.encoder_grad_norms = norms.to(self.device, copy=True)
 
 
 def _psi_error_split(psi: Tensor, psi_hat: Tensor, w_bar: Tensor) -> dict[str, Tensor]:

@@ -54,7 +54,7 @@ def csf_target(phi_next: Tensor, terminated: Tensor, psi_next: Tensor, w_bar: Te
     w_bar [B, D]. Taking the head whose Q is smallest makes ψ̂ᵀw SAC's clipped double-Q target.
     """
     j = q_values(psi_next, w_bar).squeeze(-1).argmin(dim=0)  # [B]
-    chosen = psi_next[j, torch.arange(psi_next.shape[1])]  # [B, D]
+    chosen = psi_next[j, torch.arange(psi_next.shape[1], device=psi_next.device)]  # [B, D]
     return phi_next + (1.0 - terminated) * discount * chosen
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from metacard.core.buffers import MultiTaskReplay, TaskReplay
+from metacard.core.buffers import MultiTaskReplay
 from metacard.core.config import DataConfig, EncoderConfig, flatten, with_overrides
 from metacard.core.encoders import product_of_gaussians
 from metacard.core.seeding import numpy_stream, torch_stream
@@ -28,45 +28,60 @@ def _transitions(task: int, episode: int, n: int) -> dict[str, np.ndarray]:
     }
 
 
+def _fields(batch) -> dict[str, np.ndarray]:
+    return {k: getattr(batch, k).numpy() for k in ("obs", "act", "rew", "next_obs", "terminated")}
+
+
 def test_samples_come_only_from_the_requested_task_and_never_span_episodes() -> None:
     buf = MultiTaskReplay(num_tasks=3, obs_dim=2, act_dim=1, capacity=1000)
     for task in range(3):
-        for episode in range(4):
-            buf.add(task, _transitions(task, episode, 7))
-    rng = np.random.default_rng(0)
-    out = buf.sample(np.array([2, 0, 2, 1]), 50, rng)
-    assert out["obs"].shape == (4, 50, 2) and out["terminated"].shape == (4, 50, 1)
-    assert np.all(out["obs"][:, :, 0] // 1000 == np.array([2, 0, 2, 1])[:, None])
-    # a transition's next_obs belongs to the same stored row as its obs (no episode crossing)
-    np.testing.assert_array_equal(out["next_obs"], out["obs"] + 0.5)
-    assert np.all(out["rew"][..., 0] == out["obs"][..., 0])
+        buf.add_many([task] * 4, [_transitions(task, episode, 7) for episode in range(4)])
+    for ids in (np.array([2, 0, 2, 1]), torch.tensor([2, 0, 2, 1])):  # host ids and device-drawn ids
+        out = _fields(buf.sample(ids, 50, torch.Generator().manual_seed(0)))
+        assert out["obs"].shape == (4, 50, 2) and out["terminated"].shape == (4, 50, 1)
+        assert np.all(out["obs"][:, :, 0] // 1000 == np.array([2, 0, 2, 1])[:, None])
+        # a transition's next_obs belongs to the same stored row as its obs (no episode crossing)
+        np.testing.assert_array_equal(out["next_obs"], out["obs"] + 0.5)
+        assert np.all(out["rew"][..., 0] == out["obs"][..., 0])
+    # uniform over a task's 28 rows: 28,000 draws cover every row, each about 1000 times
+    counts = np.bincount(
+        _fields(buf.sample(np.array([1]), 28_000, torch.Generator().manual_seed(1)))["act"][0, :, 0].astype(int) % 1000
+    )
+    assert (counts > 0).sum() == 28 and counts.max() < 1200
 
 
 def test_ring_buffer_keeps_the_newest_transitions_and_clear_empties_one_task() -> None:
-    buf = TaskReplay(obs_dim=2, act_dim=1, capacity=10)
-    buf.add(_transitions(0, 0, 7))
-    buf.add(_transitions(0, 1, 7))
-    assert buf.size == 10
-    kept = set(buf.data["act"][:, 0].tolist())
+    buf = MultiTaskReplay(1, obs_dim=2, act_dim=1, capacity=10)
+    buf.add(0, _transitions(0, 0, 7))
+    buf.add(0, _transitions(0, 1, 7))
+    assert buf.size(0) == 10
+    kept = set(buf.rows(0)["act"][:, 0].tolist())
     assert kept == {4.0, 5.0, 6.0, *(100.0 + s for s in range(7))}  # 0..3 overwritten
+    buf.add(0, _transitions(0, 2, 25))  # more than the capacity at once: the newest 10 stay
+    assert set(buf.rows(0)["act"][:, 0].tolist()) == {200.0 + s for s in range(15, 25)}
     multi = MultiTaskReplay(2, 2, 1, 10)
     multi.add(0, _transitions(0, 0, 5))
     multi.add(1, _transitions(1, 0, 5))
     multi.clear(0)
     assert multi.size(0) == 0 and multi.size(1) == 5
-    with pytest.raises(ValueError, match="empty"):
-        multi.sample(np.array([0]), 1, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="empty task buffer .task 0"):
+        multi.sample(np.array([0]), 1, torch.Generator())
+    with pytest.raises(ValueError, match="empty"):  # device ids cannot be read: every task must hold data
+        multi.sample(torch.tensor([1]), 1, torch.Generator())
 
 
 def test_buffer_state_round_trip() -> None:
-    buf = TaskReplay(2, 1, 10)
-    buf.add(_transitions(1, 2, 13))
-    other = TaskReplay(2, 1, 10)
+    buf = MultiTaskReplay(2, 2, 1, 10)
+    buf.add(1, _transitions(1, 2, 13))
+    buf.add(0, _transitions(0, 0, 3))
+    other = MultiTaskReplay(2, 2, 1, 10)
     other.load_state_dict(buf.state_dict())
-    a = buf.sample(20, np.random.default_rng(1))
-    b = other.sample(20, np.random.default_rng(1))
+    a = _fields(buf.sample(np.array([0, 1]), 20, torch.Generator().manual_seed(1)))
+    b = _fields(other.sample(np.array([0, 1]), 20, torch.Generator().manual_seed(1)))
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
+    other.add(1, _transitions(1, 3, 1))  # the write position survived the round trip
+    assert other.rows(1)["act"][3, 0] == 1300.0
 
 
 def test_product_of_gaussians_by_hand() -> None:

@@ -111,9 +111,9 @@ def test_offpolicy_iteration_logs_the_diagnostics() -> None:
     # the replayed data's scaled discounted return, recomputed from the buffers by hand
     scale, gamma = cfg.algo.sac.reward_scale, cfg.algo.sac.discount
     per_task = []
-    for task in trainer.rl_buffer.tasks:
-        rew = task.data["rew"][: task.size, 0]
-        lengths = [cfg.horizon] * (task.size // cfg.horizon)  # toy episodes never terminate early
+    for t in range(trainer.rl_buffer.num_tasks):
+        rew = trainer.rl_buffer.rows(t)["rew"][:, 0]
+        lengths = [cfg.horizon] * (len(rew) // cfg.horizon)  # toy episodes never terminate early
         per_task.append(returns_to_go(scale * rew, lengths, gamma).mean())
     assert m["diag/replay_return"] == pytest.approx(np.mean(per_task), rel=1e-6)
     assert m["diag/log_pi_above_uniform"] == pytest.approx(m["train/log_pi_mean"] + probe.act_dim * math.log(2.0))

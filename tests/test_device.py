@@ -1,0 +1,228 @@
+"""The device contract (docs/device.md), checked on a CPU-only machine for every registered method.
+
+A tensor made without an explicit device is caught by running the loop with torch's default
+device set to ``meta``: such a tensor becomes a meta tensor, and mixing it with the run's CPU
+tensors fails. A host sync inside an update is caught by counting the Tensor methods that read
+values back (``item``, ``tolist``, ``cpu``, ``numpy``, ``float()``, ``int()``, ``bool()``) when
+called from the project's own code.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from harness.cli import main
+from harness.config import resolve
+from harness.registry import get_method, method_names
+from harness.suites import make_suite
+from harness.trainer import make_trainer
+from metacard.core.device import add_stats, autocast, fetch_means, resolve_device, restore_generator
+from metacard.core.seeding import seed_torch_init, torch_stream
+
+ROOT = Path(__file__).resolve().parents[1]
+PROJECT = tuple(str(ROOT / d) for d in ("metacard", "baselines", "harness"))
+SYNCS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
+METHODS = method_names()
+
+
+def _trainer(method: str, env: str = "point-robot", **overrides):
+    cfg = resolve(method, env, budget="smoke", overrides={"schedule.eval_every": 1, **overrides})
+    suite = make_suite(env, 0, cfg.suite)
+    probe = suite.make_env()
+    seed_torch_init(0)
+    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train", "cpu"))
+    probe.close()
+    return make_trainer(cfg, suite, agent)
+
+
+@contextmanager
+def _default_device_meta() -> Iterator[None]:
+    torch.set_default_device("meta")
+    try:
+        yield
+    finally:
+        torch.set_default_device(None)
+
+
+@contextmanager
+def _count_syncs() -> Iterator[list[str]]:
+    """Calls of value-reading Tensor methods made from project code, as ``file:line method``."""
+    calls: list[str] = []
+    originals = {name: getattr(torch.Tensor, name) for name in SYNCS}
+
+    def wrap(name: str, original):
+        def counted(self, *args, **kwargs):
+            caller = sys._getframe(1)
+            if caller.f_code.co_filename.startswith(PROJECT):
+                calls.append(f"{Path(caller.f_code.co_filename).name}:{caller.f_lineno} {name}")
+            return original(self, *args, **kwargs)
+
+        return counted
+
+    for name, original in originals.items():
+        setattr(torch.Tensor, name, wrap(name, original))
+    try:
+        yield calls
+    finally:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, original)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_tensor_of_a_training_iteration_names_its_device(method: str) -> None:
+    trainer = _trainer(method)
+    try:
+        with _default_device_meta():
+            log = trainer.run_iteration(time.perf_counter)  # collection, updates and a meta-test
+    finally:
+        trainer.close()
+    assert log.evals, "the iteration must include a meta-test"
+    train = {k: v for k, v in log.metrics.items() if k.startswith("train/")}
+    assert train and all(np.isfinite(v) for v in train.values())
+
+
+def test_an_ml1_iteration_names_its_device_too() -> None:
+    trainer = _trainer("metacard", "door-close")
+    try:
+        with _default_device_meta():
+            log = trainer.run_iteration(time.perf_counter)
+    finally:
+        trainer.close()
+    assert np.isfinite(log.metrics["train/loss/encoder"])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_an_update_reads_nothing_back_to_the_host(method: str) -> None:
+    trainer = _trainer(method)
+    try:
+        trainer.run_iteration(time.perf_counter)  # fills the buffers / gives the agent a trial batch
+        agent = trainer.agent
+        if get_method(method).family == "off-policy":
+            batch = trainer.sample_batch()
+            with _count_syncs() as calls:
+                stats = agent.update(batch)
+        else:
+            trials, _ = trainer.collect(trainer.sample_tasks())
+            with _count_syncs() as calls:
+                stats = agent.learn(trials, trainer.cfg.schedule.num_epochs, trainer.cfg.schedule.num_minibatches)
+    finally:
+        trainer.close()
+    assert calls == []
+    assert stats and all(isinstance(v, (torch.Tensor, float)) for v in stats.values())
+    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
+
+
+def test_the_counter_sees_a_sync_from_project_code() -> None:
+    # the sync counter itself must be able to fail: a loop helper that reads a value back is caught
+    with _count_syncs() as calls:
+        fetch_means({"x": torch.ones(())}, 1)
+    assert len(calls) == 2 and calls[0].startswith("device.py") and {c.split()[-1] for c in calls} == {"cpu", "tolist"}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_same_seed_gives_identical_metrics_on_the_cpu(method: str) -> None:
+    runs = []
+    for _ in range(2):
+        trainer = _trainer(method)
+        try:
+            log = trainer.run_iteration(lambda: 0.0)
+        finally:
+            trainer.close()
+        runs.append({k: v for k, v in log.metrics.items() if not k.startswith("time/")})
+    assert runs[0] == runs[1]
+
+
+def test_stats_are_summed_on_the_device_and_fetched_as_means() -> None:
+    sums: dict = {}
+    add_stats(sums, {"a": torch.tensor(1.0), "w": 0.5})
+    add_stats(sums, {"a": torch.tensor(3.0), "w": 0.5})
+    assert isinstance(sums["a"], torch.Tensor)
+    assert fetch_means(sums, 2, prefix="train/") == {"train/a": 2.0, "train/w": 0.5}
+
+
+def test_devices_resolve_and_unavailable_ones_are_refused() -> None:
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto") == torch.device("cuda:0" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="unknown device 'gpu0'"):
+        resolve_device("gpu0")
+    with pytest.raises(ValueError, match="unsupported device 'meta'"):
+        resolve_device("meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            resolve_device("cuda:1")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_cli_refuses_cuda_without_cuda_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = ["run", "--method", "pearl", "--env", "point-robot", "--device", "cuda", "--tracking-uri", uri]
+    assert main([*args, "--checkpoint-dir", str(tmp_path / "ck"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("harness: error: device 'cuda' requested but this machine has no CUDA device")
+    assert len(err.splitlines()) == 1
+    assert not (tmp_path / "mlflow.db").exists()  # refused before the store was created
+
+
+def test_device_is_not_in_the_config_hash_but_precision_is() -> None:
+    fp32 = resolve("pearl", "point-robot")
+    bf16 = resolve("pearl", "point-robot", precision="bf16")
+    assert fp32.config_hash != bf16.config_hash and "precision" in fp32.params()
+    assert not any("device" in k for k in fp32.params())
+    with pytest.raises(ValueError, match="rl2 .on-policy PPO. runs in fp32"):
+        resolve("rl2", "point-robot", precision="bf16")
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        resolve("pearl", "point-robot", precision="fp16")
+
+
+def test_a_bf16_iteration_trains_fp32_weights_with_finite_losses() -> None:
+    trainer = _trainer("metacard")
+    trainer.cfg = resolve("metacard", "point-robot", budget="smoke", precision="bf16")
+    try:
+        log = trainer.run_iteration(time.perf_counter)
+    finally:
+        trainer.close()
+    assert all(p.dtype == torch.float32 for p in trainer.agent.critic.parameters())
+    assert np.isfinite(log.metrics["train/loss/critic"]) and np.isfinite(log.metrics["train/loss/encoder"])
+    with autocast(torch.device("cpu"), "bf16"):
+        assert (torch.ones(2, 3) @ torch.ones(3, 2)).dtype == torch.bfloat16
+
+
+def test_a_generator_state_of_another_device_type_reseeds_deterministically() -> None:
+    same = torch_stream(0, "x")
+    restore_generator(same, torch_stream(0, "y").get_state())
+    assert torch.equal(torch.rand(3, generator=same), torch.rand(3, generator=torch_stream(0, "y")))
+    foreign = torch.arange(16, dtype=torch.uint8)  # a CUDA (Philox) state has 16 bytes, a CPU one 5056
+    a, b = torch_stream(0, "x"), torch_stream(0, "x")
+    restore_generator(a, foreign)
+    restore_generator(b, foreign.clone())
+    assert torch.equal(torch.rand(3, generator=a), torch.rand(3, generator=b))
+    assert not torch.equal(torch.rand(3, generator=torch_stream(0, "x")), torch.rand(3, generator=a))
+
+
+def test_a_run_records_its_device_and_resumes_on_another_device_name(mlflow_uri: str, tmp_path: Path) -> None:
+    from mlflow.tracking import MlflowClient
+
+    from harness.run import RunOptions, run
+
+    cfg = resolve("pearl", "point-robot", overrides={"schedule.num_iterations": 2})
+    stop = RuntimeError("stop after the first iteration")
+
+    def first_only(log) -> None:
+        if log.iteration == 1:
+            raise stop
+
+    with pytest.raises(RuntimeError, match="stop after"):
+        run(cfg, RunOptions(mlflow_uri, "dev", tmp_path / "ck", progress=False, on_iteration=first_only))
+    out = run(cfg, RunOptions(mlflow_uri, "dev", tmp_path / "ck", progress=False, device="auto"))
+    assert out.status == "resumed-finished"
+    info = MlflowClient(mlflow_uri).get_run(out.run_id).data
+    assert info.params["device"] == "cpu" and info.tags["device"] == str(resolve_device("auto"))
+    assert info.tags["tf32"] == "false"

@@ -68,7 +68,13 @@ def tune(session: nox.Session) -> None:
 
 @nox.session
 def bench(session: nox.Session) -> None:
-    """Speed figures for this machine: raw env steps/s, collector steps/s, gradient steps/s."""
-    session.run(PY, "bench/env_speed.py")
-    session.run(PY, "bench/collect_speed.py")
-    session.run(PY, "bench/grad_steps.py")
+    """Speed figures for this machine: raw env steps/s, collector against raw stepping, gradient steps/s
+    against a plain-torch SAC and PPO learn times. Arguments go to bench/grad_steps.py; ``--quick`` (a
+    few steps each, under a minute per script) and ``--device X`` also to the other two, e.g.
+    ``nox -s bench -- --quick`` or ``nox -s bench -- --device cuda --precision bf16``."""
+    args = session.posargs
+    quick = ["--quick"] if "--quick" in args else []
+    device = args[args.index("--device") : args.index("--device") + 2] if "--device" in args else []
+    session.run(PY, "bench/env_speed.py", *quick)
+    session.run(PY, "bench/collect_speed.py", *quick, *device)
+    session.run(PY, "bench/grad_steps.py", *args)

@@ -1,10 +1,12 @@
 """Raw single-env stepping speed of the task suites, random actions, one core.
 
-    python bench/env_speed.py [--steps N] [--all] [--seed S]
+    python bench/env_speed.py [--steps N] [--all] [--seed S] [--quick]
 
 Prints, per env: observation size, env steps/s (``step`` calls only), mean ``reset``
 time and the wall-clock steps/s including resets at the suite horizon or on
 termination. Figures are printed, never asserted (the machine is shared and noisy).
+`vec_steps` is the raw stepping of several slots at once that bench/collect_speed.py and
+bench/onpolicy_collect.py hold the collector against.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ try:
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from harness.suites import ALL_ENVS, make_suite
+from harness.vec_env import VecMetaEnv
 
 DEFAULT_ENVS = (
     "point-robot",
@@ -72,12 +75,35 @@ def measure(name: str, steps: int, seed: int) -> dict[str, float]:
     }
 
 
+def vec_steps(vec: VecMetaEnv, slots: int, steps_per_slot: int, seed: int = 0) -> tuple[int, float, float]:
+    """Raw stepping of slots 0..slots-1 of ``vec`` together, random actions, a reset wherever an episode
+    ends (as `harness.collect.rollout` steps them, without the policy and the bookkeeping).
+
+    Returns (env steps, wall seconds, process-CPU seconds); env steps count one per slot per step.
+    """
+    rng = np.random.default_rng(seed)
+    for s in range(slots):
+        vec.reset(s, seed + s)
+    active = np.zeros(vec.num_envs, bool)
+    active[:slots] = True
+    actions = rng.uniform(-1.0, 1.0, (steps_per_slot, vec.num_envs, vec.act_dim)).astype(np.float32)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(steps_per_slot):
+        out = vec.step(actions[i], active)
+        for s in np.flatnonzero(out.terminated[:slots] | out.truncated[:slots]):
+            vec.reset(int(s), int(rng.integers(2**31)))
+    return steps_per_slot * slots, time.perf_counter() - wall, time.process_time() - cpu
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="env steps per env")
     parser.add_argument("--all", action="store_true", help="all envs instead of a representative subset")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="300 steps per env (a check, not a figure)")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.steps = 300
     _pin_to_one_core()
     names = ALL_ENVS if args.all else DEFAULT_ENVS
     print(f"{'env':24s} {'obs':>4s} {'steps/s':>9s} {'reset ms':>9s} {'wall steps/s':>13s} {'resets':>7s}")

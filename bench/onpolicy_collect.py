@@ -16,7 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 try:
@@ -24,24 +23,12 @@ try:
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from harness.config import resolve
+from env_speed import vec_steps  # bench/ is on sys.path when this file runs as a script
+
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
 from metacard.core.seeding import seed_torch_init, torch_stream
-
-
-def _env_only(trainer, slots: int, steps: int) -> float:
-    vec, rng = trainer.vec, np.random.default_rng(0)
-    for s in range(slots):
-        vec.reset(s, s)
-    active = np.zeros(vec.num_envs, bool)
-    active[:slots] = True
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        out = vec.step(rng.uniform(-1, 1, (vec.num_envs, vec.act_dim)).astype(np.float32), active)
-        for s in np.flatnonzero(out.terminated[:slots] | out.truncated[:slots]):
-            vec.reset(int(s), int(s))
-    return steps * slots / (time.perf_counter() - t0)
 
 
 def bench(method: str, env: str, slots: int, budget: str, iterations: int) -> None:
@@ -61,7 +48,8 @@ def bench(method: str, env: str, slots: int, budget: str, iterations: int) -> No
         agent.learn(trials, 1, 1)
         t2 = time.perf_counter()
         collect_s, update_s, steps = collect_s + t1 - t0, update_s + t2 - t1, steps + trainer.env_steps - before
-    env_only = _env_only(trainer, slots, 2000 if env.startswith("point") else 300)
+    raw_steps, raw_wall, _ = vec_steps(trainer.vec, slots, 2000 if env.startswith("point") else 300)
+    env_only = raw_steps / raw_wall
     trainer.close()
     print(
         f"{method:8s} {env:18s} E={slots:3d} trial={trials.obs.shape[1]:5d} steps | "

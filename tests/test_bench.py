@@ -1,0 +1,57 @@
+"""The plain-torch SAC update that bench/grad_steps.py times the methods against really is a learning
+SAC update: a yardstick that computed nothing useful would make every method look slow."""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import sys
+from pathlib import Path
+
+import torch
+
+_spec = importlib.util.spec_from_file_location("grad_steps", Path(__file__).parents[1] / "bench" / "grad_steps.py")
+grad_steps = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("grad_steps", grad_steps)  # dataclasses look their module up there
+_spec.loader.exec_module(grad_steps)
+
+CPU = torch.device("cpu")
+SIZES = grad_steps.ReferenceSizes(
+    obs_dim=3, act_dim=2, latent_dim=2, hidden=(32, 32), encoder_hidden=(32,), use_next_obs=True, lr=1e-3
+)
+
+
+def _reference_and_batch(seed: int = 0):
+    torch.manual_seed(seed)
+    ref = grad_steps.ReferenceSAC(SIZES, CPU, torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(seed + 1)
+    context = grad_steps.random_transitions(4, 16, SIZES.obs_dim, SIZES.act_dim, CPU, gen)
+    rl = grad_steps.random_transitions(4, 32, SIZES.obs_dim, SIZES.act_dim, CPU, gen)
+    return ref, context, rl
+
+
+def test_reference_update_fits_a_fixed_batch():
+    ref, context, rl = _reference_and_batch()
+    # terminal transitions with a reward that is a function of s: the Q targets are a fixed regression
+    rl = {**rl, "rew": rl["obs"][..., :1], "terminated": torch.ones_like(rl["terminated"])}
+    history = [ref.update(context, rl) for _ in range(100)]
+
+    def mean(name: str, steps: slice) -> float:
+        return float(torch.stack([h[name] for h in history[steps]]).mean())
+
+    q_start, q_end = mean("loss/q", slice(0, 5)), mean("loss/q", slice(-5, None))
+    assert q_end < 0.2 * q_start, f"Bellman loss {q_start:.3f} -> {q_end:.3f}"
+    # V chases min Q - log pi, which moves once Q learns: its fall is measured while Q is still near its start
+    v_start, v_early = mean("loss/v", slice(0, 5)), mean("loss/v", slice(25, 30))
+    assert v_early < 0.7 * v_start, f"value loss {v_start:.3f} -> {v_early:.3f}"
+
+
+def test_reference_target_value_moves_by_tau_towards_the_stepped_value_network():
+    ref, context, rl = _reference_and_batch()
+    target_before = copy.deepcopy(ref.v_target)
+    ref.update(context, rl)
+    for before, now, source in zip(
+        target_before.parameters(), ref.v_target.parameters(), ref.v.parameters(), strict=True
+    ):
+        torch.testing.assert_close(now, (1 - SIZES.tau) * before + SIZES.tau * source)
+        assert not torch.equal(now, before)

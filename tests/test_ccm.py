@@ -20,10 +20,17 @@ from baselines.ccm import (
 )
 from harness.config import resolve
 from harness.registry import get_method
+from metacard.core.device import autocast
 from metacard.core.encoders import context_features
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
-from tests.test_pearl import _batch
+from tests.test_pearl import (
+    _batch,
+    assert_bf16_update_close_to_fp32,
+    assert_networks_placed_on_the_device,
+    assert_update_names_every_device,
+    assert_update_reads_nothing_back,
+)
 
 OWN = ("encoder", "key_encoder", "score", "policy", "qf", "vf", "target_vf")
 EXPLORER = ("policy", "qf", "vf", "target_vf")
@@ -180,7 +187,7 @@ def test_update_steps_every_network_and_gives_momentum_encoder_and_targets_no_gr
     agent = _agent()
     before = _snapshot(agent)
     stats = agent.update(_train_batch(agent))
-    assert all(np.isfinite(v) for v in stats.values()) and stats["phase/pretrain"] == 0.0
+    assert all(np.isfinite(float(v)) for v in stats.values()) and stats["phase/pretrain"] == 0.0
     assert _changed(agent, before) == set(_modules(agent))  # targets and the key encoder by Polyak averaging
     for name in ("key_encoder", "target_vf", "explorer.target_vf"):
         assert all(p.grad is None for p in _modules(agent)[name].parameters()), name
@@ -203,11 +210,11 @@ def test_pretraining_contrastive_step_lowers_the_contrastive_loss_on_a_fixed_bat
     # the rlkit ±3e-3 last layer starts every z near 0 (logits ≈ 0, loss 10·log T), hence the larger lr
     agent = _agent({"algo.pretrain_steps": 100, "algo.net.lr": 3e-3})
     batch = _train_batch(agent)
-    first = agent.update(batch)["loss/contrastive"]
+    first = float(agent.update(batch)["loss/contrastive"])
     assert first == pytest.approx(10 * math.log(agent.data_spec.meta_batch), rel=1e-3)
     for _ in range(98):
         agent.update(batch)
-    assert agent.update(batch)["loss/contrastive"] < 0.75 * first
+    assert float(agent.update(batch)["loss/contrastive"]) < 0.75 * first
 
 
 # ---- acting ----------------------------------------------------------------------------------------
@@ -297,7 +304,7 @@ def test_state_dict_round_trip_keeps_the_phase_the_explorer_and_the_key_encoder(
         for a, b in zip(m.parameters(), _modules(clone)[n].parameters(), strict=True):
             assert torch.equal(a, b), n
     assert clone.explorer.encoder is clone.encoder
-    stats = [a.update(_train_batch(a, seed=9)) for a in (agent, clone)]
+    stats = [{k: float(v) for k, v in a.update(_train_batch(a, seed=9)).items()} for a in (agent, clone)]
     assert stats[0] == stats[1]
 
 
@@ -309,3 +316,65 @@ def test_sac_v2_temperature_is_tuned_separately_for_both_agents_when_the_budget_
     stats = agent.update(_train_batch(agent))
     assert all(not torch.equal(b, t.log_alpha.detach()) for b, t in zip(before, temps))
     assert {"alpha", "explore/alpha"} <= stats.keys()
+
+
+# ---- the device contract (docs/device.md) ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("bottleneck", [False, True])
+def test_pretraining_and_rl_updates_read_nothing_back_to_the_host(bottleneck: bool) -> None:
+    agent = _agent({"algo.pretrain_steps": 1, "algo.encoder.information_bottleneck": bottleneck})
+    assert assert_update_reads_nothing_back(agent, _train_batch(agent))["phase/pretrain"] == 1.0
+    stats = assert_update_reads_nothing_back(agent, _train_batch(agent, seed=3))
+    assert stats["phase/pretrain"] == 0.0 and {"loss/contrastive", "explore/loss/q"} <= stats.keys()
+
+
+def test_pretraining_and_rl_updates_create_every_tensor_on_the_agents_device() -> None:
+    agent = _agent({"algo.pretrain_steps": 1})
+    assert_update_names_every_device(agent, _train_batch(agent))  # pre-training
+    assert_update_names_every_device(agent, _train_batch(agent, seed=3))  # RL, with the intrinsic reward
+
+
+def test_acting_creates_every_tensor_on_the_agents_device() -> None:
+    agent = _agent({"algo.explore_episodes": 1})
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2, 2)).astype(np.float32)
+    torch.set_default_device("meta")
+    try:
+        agent.reset(2, torch.Generator().manual_seed(1))
+        for _ in range(2):
+            act = agent.act(obs, False)
+            agent.observe(obs, act, np.ones(2, np.float32), obs + 0.1, np.array([True, False]))
+        agent.end_episode(np.array([0]), infer=True)
+        act = agent.act(obs, False)  # slot 0 exploits, slot 1 still explores
+    finally:
+        torch.set_default_device(None)
+    assert isinstance(act, np.ndarray) and act.shape == (2, 2) and np.isfinite(act).all()
+    assert agent.exploration_z().device == agent.device
+
+
+def test_the_contrastive_score_and_the_explorer_are_moved_to_the_agents_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert_networks_placed_on_the_device(_agent, monkeypatch)
+
+
+@pytest.mark.parametrize("pretrain_steps", [0, 1])
+def test_bf16_update_is_finite_close_to_fp32_and_keeps_fp32_weights(pretrain_steps: int) -> None:
+    def build():
+        return _agent({"algo.pretrain_steps": pretrain_steps})
+
+    assert_bf16_update_close_to_fp32(build, _train_batch(build()))
+
+
+def test_the_intrinsic_reward_is_computed_in_fp32_under_bf16_autocast() -> None:
+    # bf16 rounds CE(z_prev) − CE(z_new), a difference of two nearly equal numbers, to 0
+    agent = _agent()
+    batch = _train_batch(agent)
+    keys = agent.keys(batch)
+    state = agent.generator.get_state()
+    fp32 = agent.intrinsic_reward(batch, keys)
+    agent.generator.set_state(state)  # the same prefix lengths
+    with autocast(torch.device("cpu"), "bf16"):
+        bf16 = agent.intrinsic_reward(batch, keys)
+    assert fp32.r_int.abs().max() > 0
+    for a, b in ((bf16.r_int, fp32.r_int), (bf16.z_prev, fp32.z_prev), (bf16.z_new, fp32.z_new)):
+        assert a.dtype == torch.float32 and torch.equal(a, b)

@@ -1,13 +1,23 @@
-"""PEARL's gradient routing (oyster: encoder gradients from the Q loss and the KL only)."""
+"""PEARL's gradient routing (oyster: encoder gradients from the Q loss and the KL only), and the
+device contract of its update (docs/device.md), with checks that SFC, CCM and the reference rows reuse."""
 
 from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from harness.config import resolve
 from harness.registry import get_method
+from metacard.core.acting import SetEncoderAgent
+from metacard.core.device import autocast
+from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch, TransitionBatch
 
 
@@ -75,7 +85,7 @@ def test_update_steps_every_network_but_never_gives_targets_gradients(agent) -> 
         for n in ("encoder", "policy", "qf", "vf", "target_vf")
     }
     stats = agent.update(_train_batch(agent))
-    assert all(np.isfinite(v) for v in stats.values())
+    assert all(np.isfinite(float(v)) for v in stats.values())
     for n, old in before.items():
         changed = any(not torch.equal(a, b) for a, b in zip(old, getattr(agent, n).parameters()))
         assert changed, n  # target_vf changes by the Polyak update, not by gradients
@@ -109,4 +119,132 @@ def test_learned_temperature_trains_only_log_alpha_and_scales_the_entropy_terms(
     before = agent.temperature.value.item()
     assert before == pytest.approx(0.5)
     stats = agent.update(batch)
-    assert stats["alpha"] != pytest.approx(before)
+    assert float(stats["alpha"]) != pytest.approx(before)
+
+
+# ---- the device contract (docs/device.md), shared with SFC, CCM and the reference rows -----------
+
+PROJECT = tuple(str(Path(__file__).resolve().parents[1] / d) for d in ("metacard", "baselines", "harness"))
+HOST_READS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
+
+
+@contextmanager
+def host_reads() -> Iterator[list[str]]:
+    """Calls of Tensor methods that read a value back to the host, made from project code (``file:line name``)."""
+    calls: list[str] = []
+    own = {name: torch.Tensor.__dict__.get(name) for name in HOST_READS}  # None: inherited from TensorBase
+
+    def counted(name: str, original: Callable) -> Callable:
+        def read(self, *args, **kwargs):
+            caller = sys._getframe(1).f_code.co_filename
+            if caller.startswith(PROJECT):
+                calls.append(f"{Path(caller).name}:{sys._getframe(1).f_lineno} {name}")
+            return original(self, *args, **kwargs)
+
+        return read
+
+    for name in HOST_READS:
+        setattr(torch.Tensor, name, counted(name, getattr(torch.Tensor, name)))
+    try:
+        yield calls
+    finally:
+        for name, original in own.items():
+            if original is None:
+                delattr(torch.Tensor, name)
+            else:
+                setattr(torch.Tensor, name, original)
+
+
+def assert_update_reads_nothing_back(agent, batch: TrainBatch) -> dict:
+    """One update makes no host read and returns 0-dim tensors without gradient (or config floats)."""
+    with host_reads() as calls:
+        stats = agent.update(batch)
+    assert calls == []
+    for k, v in stats.items():
+        assert isinstance(v, float) or (isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad), k
+    return stats
+
+
+def assert_update_names_every_device(agent, batch: TrainBatch) -> None:
+    """With torch's default device set to meta, a tensor made without ``device=`` is a meta tensor
+    and fails against the agent's CPU tensors."""
+    torch.set_default_device("meta")
+    try:
+        stats = agent.update(batch)
+    finally:
+        torch.set_default_device(None)
+    assert all(not isinstance(v, torch.Tensor) or v.device == agent.device for v in stats.values())
+    assert np.isfinite([float(v) for v in stats.values()]).all()
+
+
+def assert_networks_placed_on_the_device(build: Callable[[], object], monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every network an agent holds goes through ``on_device``: with it moving to meta, no CPU parameter is left."""
+    monkeypatch.setattr(SetEncoderAgent, "on_device", lambda self, module: module.to("meta"))
+    agent = build()
+    agents = [agent, *(v for v in vars(agent).values() if isinstance(v, SetEncoderAgent))]  # CCM's explorer
+    modules = {f"{i}.{n}": m for i, a in enumerate(agents) for n, m in vars(a).items() if isinstance(m, nn.Module)}
+    assert {"0.encoder", "0.policy", "0.qf", "0.vf", "0.target_vf", "0.temperature"} <= modules.keys()
+    for name, module in modules.items():
+        assert all(t.device.type == "meta" for t in (*module.parameters(), *module.buffers())), name
+    for a in agents:
+        assert all(p.device.type == "meta" for o in a.optimizers.values() for g in o.param_groups for p in g["params"])
+
+
+def assert_bf16_update_close_to_fp32(build: Callable[[], object], batch: TrainBatch) -> None:
+    """One update under CPU bf16 autocast: finite statistics, losses within bf16's error of fp32's on the
+    same batch and weights, and fp32 parameters and gradients (the master weights)."""
+    stats = {}
+    for precision in ("fp32", "bf16"):
+        agent = build()
+        with autocast(torch.device("cpu"), precision):
+            stats[precision] = {k: float(v) for k, v in agent.update(batch).items()}
+        params = [p for m in vars(agent).values() if isinstance(m, nn.Module) for p in m.parameters()]
+        assert all(p.dtype == torch.float32 for p in params)
+        assert all(p.grad.dtype == torch.float32 for p in params if p.grad is not None)
+    assert stats["fp32"].keys() == stats["bf16"].keys()
+    assert np.isfinite(list(stats["bf16"].values())).all()
+    for k, want in stats["fp32"].items():
+        if k.startswith(("loss/", "explore/loss/")):  # bf16 keeps ~3 significant digits; the policy's noise
+            assert stats["bf16"][k] == pytest.approx(want, rel=0.15, abs=0.02), k  # is drawn in bf16 too
+
+
+def _fresh_agent(overrides: dict | None = None):
+    cfg = resolve("pearl", "point-robot", budget="smoke", overrides=overrides)
+    seed_torch_init(0)
+    return get_method("pearl").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
+
+
+@pytest.mark.parametrize("learn_temperature", [False, True])
+def test_update_reads_nothing_back_to_the_host(learn_temperature: bool) -> None:
+    agent = _fresh_agent({"algo.sac.learn_temperature": learn_temperature})
+    stats = assert_update_reads_nothing_back(agent, _train_batch(agent))
+    assert {"loss/q", "loss/kl", "loss/v", "loss/policy", "alpha", "kl"} <= stats.keys()
+
+
+def test_update_creates_every_tensor_on_the_agents_device() -> None:
+    agent = _fresh_agent()
+    assert_update_names_every_device(agent, _train_batch(agent))
+
+
+def test_every_network_and_the_temperature_are_moved_to_the_agents_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert_networks_placed_on_the_device(_fresh_agent, monkeypatch)
+
+
+def test_bf16_update_is_finite_close_to_fp32_and_keeps_fp32_weights() -> None:
+    agent = _fresh_agent()
+    assert_bf16_update_close_to_fp32(_fresh_agent, _train_batch(agent))
+
+
+def test_a_generator_state_from_another_device_type_is_reseeded_not_refused() -> None:
+    agent = _fresh_agent()
+    agent.update(_train_batch(agent))
+    state = agent.state_dict()
+    state["generator"] = torch.arange(16, dtype=torch.uint8)  # the size of a CUDA (Philox) generator state
+    draws = []
+    for _ in range(2):
+        clone = _fresh_agent({"algo.sac.discount": 0.9})
+        clone.load_state_dict(state)
+        draws.append(torch.randn(4, generator=clone.generator))
+        for a, b in zip(agent.qf.parameters(), clone.qf.parameters(), strict=True):
+            assert torch.equal(a, b)
+    torch.testing.assert_close(draws[0], draws[1], rtol=0, atol=0)  # determined by the checkpoint

@@ -12,6 +12,11 @@ from harness.suites import make_suite
 from metacard.core.types import TrainBatch
 from tests.learning import adapted_vs_prior
 from tests.test_pearl import _batch as random_transitions
+from tests.test_pearl import (
+    assert_bf16_update_close_to_fp32,
+    assert_update_names_every_device,
+    assert_update_reads_nothing_back,
+)
 
 
 @pytest.mark.parametrize("method", ["sac", "oracle"])
@@ -26,7 +31,7 @@ def test_memoryless_rows_ignore_the_context(method: str) -> None:
     for ctx in (ctx_a, ctx_b):  # same seed, same RL batch, different contexts: identical updates
         torch.manual_seed(0)  # network initialisation
         agent = get_method(method).build(cfg.algo, obs_dim, 2, torch.Generator().manual_seed(0))
-        stats = agent.update(TrainBatch(np.arange(d.meta_batch), ctx, rl))
+        stats = {k: float(v) for k, v in agent.update(TrainBatch(np.arange(d.meta_batch), ctx, rl)).items()}
         losses.append(stats)
         assert all(p.grad is None for p in agent.encoder.parameters())
         assert stats["loss/kl"] == 0.0 and "kl" not in stats
@@ -60,3 +65,29 @@ def test_oracle_beats_memoryless_sac_on_the_point_robot() -> None:
     sac = adapted_vs_prior("sac", "point-robot", short)
     # a goal it sees vs a goal it must guess (passed at seed 0 on this machine)
     assert oracle.adapted_return > sac.adapted_return + 3.0, (oracle, sac)
+
+
+def _memoryless(method: str):
+    cfg = resolve(method, "point-robot", budget="smoke")
+    obs_dim = make_suite("point-robot", 0, cfg.suite).make_env().obs_dim
+    d = cfg.algo.data
+    batch = TrainBatch(
+        torch.arange(d.meta_batch),
+        random_transitions(d.meta_batch, d.context_size, obs_dim, 2, seed=1),
+        random_transitions(d.meta_batch, d.batch_size, obs_dim, 2, seed=0),
+    )
+
+    def build():
+        torch.manual_seed(0)
+        return get_method(method).build(cfg.algo, obs_dim, 2, torch.Generator().manual_seed(0))
+
+    return build, batch
+
+
+@pytest.mark.parametrize("method", ["sac", "oracle"])
+def test_memoryless_update_keeps_to_the_device_contract(method: str) -> None:
+    # z of size 0: the KL is a constant 0 that must still be made on the agent's device
+    build, batch = _memoryless(method)
+    assert float(assert_update_reads_nothing_back(build(), batch)["loss/kl"]) == 0.0
+    assert_update_names_every_device(build(), batch)
+    assert_bf16_update_close_to_fp32(build, batch)

@@ -14,7 +14,13 @@ from harness.config import resolve
 from harness.registry import get_method
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
-from tests.test_pearl import _batch
+from tests.test_pearl import (
+    _batch,
+    assert_bf16_update_close_to_fp32,
+    assert_networks_placed_on_the_device,
+    assert_update_names_every_device,
+    assert_update_reads_nothing_back,
+)
 
 NETS = ("encoder", "policy", "qf", "vf", "target_vf", "phi", "w", "psi", "target_psi")
 
@@ -151,7 +157,7 @@ def test_update_steps_every_network_and_targets_only_by_polyak() -> None:
     agent = _agent()
     before = {n: [p.detach().clone() for p in getattr(agent, n).parameters()] for n in NETS}
     stats = agent.update(_train_batch(agent))
-    assert all(np.isfinite(v) for v in stats.values())
+    assert all(np.isfinite(float(v)) for v in stats.values())
     assert {"loss/r", "loss/sf", "loss/encoder", "loss/q", "loss/kl"} <= stats.keys()
     for n, old in before.items():
         assert any(not torch.equal(a, b) for a, b in zip(old, getattr(agent, n).parameters())), n
@@ -201,4 +207,30 @@ def test_sac_v2_temperature_is_tuned_when_the_budget_asks_for_it() -> None:
     before = agent.temperature.log_alpha.detach().clone()
     stats = agent.update(_train_batch(agent))
     assert not torch.equal(before, agent.temperature.log_alpha.detach())
-    assert stats["alpha"] == pytest.approx(agent.temperature.value.item(), rel=1e-2)
+    assert float(stats["alpha"]) == pytest.approx(agent.temperature.value.item(), rel=1e-2)
+
+
+# ---- the device contract (docs/device.md) ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("critic_trains_encoder", [False, True])
+def test_update_reads_nothing_back_to_the_host(critic_trains_encoder: bool) -> None:
+    agent = _agent({"algo.critic_trains_encoder": critic_trains_encoder})
+    stats = assert_update_reads_nothing_back(agent, _train_batch(agent))
+    assert {"loss/r", "loss/sf", "loss/encoder", "loss/q"} <= stats.keys()
+
+
+def test_update_creates_every_tensor_on_the_agents_device() -> None:
+    agent = _agent()
+    assert_update_names_every_device(agent, _train_batch(agent))
+
+
+def test_the_successor_feature_networks_are_moved_to_the_agents_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert_networks_placed_on_the_device(_agent, monkeypatch)
+    agent = _agent()  # on_device restored
+    assert {"phi", "w", "psi", "target_psi"} <= {n for n, m in vars(agent).items() if isinstance(m, nn.Module)}
+
+
+def test_bf16_update_is_finite_close_to_fp32_and_keeps_fp32_weights() -> None:
+    agent = _agent()
+    assert_bf16_update_close_to_fp32(_agent, _train_batch(agent))

@@ -51,8 +51,9 @@ class ProtocolConfig:
 
 @dataclass(frozen=True)
 class EvalResult:
-    success_rate: float
-    """Mean over tasks and trials of any-step success in the scored episodes, in [0, 1]."""
+    success_rate: float | None
+    """Mean over tasks and trials of any-step success in the scored episodes, in [0, 1]; None where
+    the suite defines no success (`TaskSuite.has_success`)."""
     ret: float
     """Mean return of the scored episodes."""
     returns_by_episode: np.ndarray
@@ -85,8 +86,10 @@ def evaluate(
     protocol: ProtocolConfig,
     rng: np.random.Generator,
     generator: torch.Generator,
+    has_success: bool = True,
 ) -> EvalResult:
-    """Run the protocol on ``tasks`` (at most ``vec.num_envs`` at a time) with the eval streams given."""
+    """Run the protocol on ``tasks`` (at most ``vec.num_envs`` at a time) with the eval streams given;
+    ``has_success``: whether their suite defines success (else ``success_rate`` is None)."""
     returns, successes, latents, index, features = [], [], [], [], []
     scored_diagnostics: dict[str, list[float]] = {}
     for _ in range(protocol.num_trials):
@@ -129,7 +132,7 @@ def evaluate(
     suc = np.concatenate([np.asarray(s, float) for s in successes])
     scored = slice(protocol.num_exploration_episodes, None)
     return EvalResult(
-        success_rate=float(suc[:, scored].mean()),
+        success_rate=float(suc[:, scored].mean()) if has_success else None,
         ret=float(ret[:, scored].mean()),
         returns_by_episode=ret.mean(axis=0),
         latents=np.concatenate(latents),
@@ -157,17 +160,25 @@ def evaluate_splits(
     """`evaluate` on the train subset and the test tasks, as every trainer reports them."""
     return {
         split: evaluate(
-            agent, vec, eval_tasks(suite.train_tasks, suite.test_tasks, protocol, split), protocol, rng, generator
+            agent,
+            vec,
+            eval_tasks(suite.train_tasks, suite.test_tasks, protocol, split),
+            protocol,
+            rng,
+            generator,
+            suite.has_success,
         )
         for split in ("train", "test")
     }
 
 
 def eval_metrics(evals: dict[str, EvalResult]) -> dict[str, float]:
-    """``eval/{split}/success_rate``, ``/return`` and ``/return_episode_k`` (docs/metrics.md)."""
+    """``eval/{split}/success_rate`` (where the suite defines success), ``/return`` and
+    ``/return_episode_k`` (docs/metrics.md)."""
     metrics: dict[str, float] = {}
     for split, res in evals.items():
-        metrics[f"eval/{split}/success_rate"] = res.success_rate
+        if res.success_rate is not None:
+            metrics[f"eval/{split}/success_rate"] = res.success_rate
         metrics[f"eval/{split}/return"] = res.ret
         for k, r in enumerate(res.returns_by_episode):
             metrics[f"eval/{split}/return_episode_{k + 1}"] = float(r)

@@ -66,6 +66,8 @@ class TwoArmedBanditEnv:
 class TwoArmedBanditSuite:
     """``two-armed-bandit``: 40 train / 10 test tasks; ``success`` marks a pull of the good arm."""
 
+    has_success = True
+
     def __init__(self, name: str, seed: int, options: SuiteOptions) -> None:
         if name != "two-armed-bandit":
             raise ValueError(f"TwoArmedBanditSuite does not provide {name!r}")

@@ -109,6 +109,8 @@ class ML1Env:
 class ML1Suite:
     """An ML1 environment (``door-close`` → ``door-close-v3``) with MetaCURE's train/test split."""
 
+    has_success = True  # Meta-World's info["success"]: the headline metric
+
     def __init__(self, name: str, seed: int, options: SuiteOptions) -> None:
         self._v3_name = _v3_name(name)
         self._options = options

@@ -322,6 +322,8 @@ def _sample_split(
 class MujocoSuite:
     """One of the six MuJoCo families; tasks drawn from ``np.random.default_rng(seed)``."""
 
+    has_success = False  # locomotion has no goal to reach: `_MujocoEnv.step` reports success 0
+
     def __init__(self, name: str, seed: int, options: SuiteOptions) -> None:
         if name not in FAMILIES:
             raise ValueError(f"MujocoSuite does not provide {name!r}")

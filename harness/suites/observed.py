@@ -44,6 +44,7 @@ class TaskObservedSuite:
     def __init__(self, suite: TaskSuite) -> None:
         self._suite = suite
         self.info = suite.info
+        self.has_success = suite.has_success  # observing the task changes no step's success
         self.train_tasks = suite.train_tasks
         self.test_tasks = suite.test_tasks
         self._num_params = len(suite.train_tasks[0].params)

@@ -99,6 +99,8 @@ def _wind_task(env: str, split: Split, index: int, speed: float, angle: float) -
 class PointRobotSuite:
     """``point-robot`` (goal varies) or ``point-robot-wind`` (wind varies); 40 train / 10 test tasks."""
 
+    has_success = True  # within SUCCESS_RADIUS of the goal at some step
+
     def __init__(self, name: str, seed: int, options: SuiteOptions) -> None:
         if name not in ("point-robot", "point-robot-wind"):
             raise ValueError(f"PointRobotSuite does not provide {name!r}")

@@ -154,6 +154,13 @@ def provenance_tags() -> dict[str, str]:
     return tags
 
 
+def create_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str]) -> str:
+    """A new run of ``experiment_id`` named ``name``, carrying `provenance_tags` and then ``tags``
+    (which win on a clash); its id. Harness runs and tuning studies and trials are created here,
+    so none lacks MLflow's Source or Created by (issue #15)."""
+    return str(client.create_run(experiment_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id)
+
+
 def git_sha() -> str:
     try:
         out = subprocess.run(
@@ -282,8 +289,7 @@ class Tracker:
         )
 
     def start(self, name: str, tags: Mapping[str, str], params: Mapping[str, str]) -> str:
-        run = self.client.create_run(self.experiment_id, run_name=name, tags={**provenance_tags(), **tags})
-        self.run_id = run.info.run_id
+        self.run_id = create_run(self.client, self.experiment_id, name, tags)
         items = [Param(k, v[:6000]) for k, v in sorted(params.items())]
         for i in range(0, len(items), MAX_PARAMS):
             self.client.log_batch(self.run_id, params=items[i : i + MAX_PARAMS])

@@ -15,6 +15,7 @@ from optuna.trial import TrialState
 
 from harness.cli import main
 from harness.presets import load_preset, save_preset
+from harness.tracking import user_name
 from harness.tune import Fixed, Range, parse_space
 from harness.tuning import reporting
 from harness.tuning import storage as tune_storage
@@ -82,6 +83,8 @@ def test_study_stores_trials_and_nests_one_mlflow_run_per_trial_under_the_parent
     assert sorted(trial_runs) == [0, 1]
     harness_runs = tuner.runs("run")
     assert len(harness_runs) == 4  # 2 trials x 2 seeds
+    for run in [parent, *trial_runs.values(), *harness_runs]:  # MLflow's Source and Created by, on every run
+        assert run.data.tags["mlflow.source.name"] == "harness tune" and run.data.tags["mlflow.user"] == user_name()
     for t in trials:
         r = trial_runs[t.number]
         assert r.data.tags["mlflow.parentRunId"] == parent.info.run_id and r.info.status == "FINISHED"

@@ -21,7 +21,7 @@ from harness.config import resolve
 from harness.tuning.options import StudyOptions
 from harness.tuning.space import Fixed, TuneSpec
 from harness.tuning.storage import requeue
-from harness.tuning.tracking import child_runs, now_ms, open_experiment, set_tags
+from harness.tuning.tracking import child_runs, create_run, now_ms, open_experiment, set_tags
 
 
 class Intermediate:
@@ -63,9 +63,7 @@ class Objective:
         overrides = self.spec.run_overrides(params)
         common = {"optuna_study_name": trial.study.study_name, "optuna_trial_number": str(trial.number)}
         roles = {"mlflow.parentRunId": self.parent_id, "tune_role": "trial", "kind": "trial", "optuna_state": "RUNNING"}
-        trial_run = self.client.create_run(
-            self.experiment_id, run_name=f"trial-{trial.number}", tags={**roles, **common}
-        ).info.run_id
+        trial_run = create_run(self.client, self.experiment_id, f"trial-{trial.number}", {**roles, **common})
         trial.set_user_attr("mlflow_run_id", trial_run)
         trial.set_user_attr("worker", self.worker)
         fixed = {n: v.value for n, v in self.spec.space.items() if isinstance(v, Fixed)}

@@ -13,10 +13,10 @@ from mlflow.tracking import MlflowClient
 
 # the race-safe one (store lock, create-or-get, artifacts beside a SQLite store): tuning workers
 # start at once and would otherwise race MLflow's migrations and create_experiment (issue #16)
-from harness.tracking import open_experiment, provenance_tags
+from harness.tracking import create_run, open_experiment
 from harness.tuning.space import TuneSpec
 
-__all__ = ["child_runs", "now_ms", "open_experiment", "parent_run", "set_tags"]
+__all__ = ["child_runs", "create_run", "now_ms", "open_experiment", "parent_run", "set_tags"]
 
 
 def now_ms() -> int:
@@ -35,7 +35,6 @@ def parent_run(client: MlflowClient, experiment_id: str, study: optuna.Study, sp
     runs = find()
     if not runs:
         tags = {
-            **provenance_tags(),
             "tune_role": "study",
             "optuna_study_uid": uid,
             "optuna_study_name": study.study_name,
@@ -43,7 +42,7 @@ def parent_run(client: MlflowClient, experiment_id: str, study: optuna.Study, sp
             "method": spec.method,
             "budget": spec.budget,
         }
-        mine = client.create_run(experiment_id, run_name=f"study-{study.study_name}", tags=tags).info.run_id
+        mine = create_run(client, experiment_id, f"study-{study.study_name}", tags)
         sig = spec.signature()
         params = [Param(k, str(v)) for k, v in sig.items() if k not in ("space", "set")]
         params += [Param(f"space.{k}", v) for k, v in sig["space"].items()]

@@ -220,6 +220,54 @@ def _create_or_get(client: MlflowClient, uri: str, experiment: str, attempts: in
     raise AssertionError("unreachable")
 
 
+REPORT_EXPERIMENT_SUFFIX = "-reports"
+REPORT_EXPERIMENT_TAG = "harness.report_experiment"
+"""Tag of a study's experiment: the name of the experiment holding its report runs."""
+BENCHMARK_EXPERIMENT_TAG = "harness.benchmark_experiment"
+"""Tag of a report experiment: the experiment whose runs its reports render."""
+DESCRIPTION_TAG = "mlflow.note.content"
+"""What MLflow's UI shows as an experiment's (or a run's) description."""
+
+
+def report_experiment_name(experiment: str) -> str:
+    """Where the report runs of a study in ``experiment`` live: ``paper-table-ml1-reports``."""
+    return experiment + REPORT_EXPERIMENT_SUFFIX
+
+
+def open_report_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str]:
+    """A client and the id of ``report_experiment_name(experiment)``, created if missing (artifacts
+    beside a SQLite store, as `open_experiment`), the two experiments tagged with each other's name.
+
+    A sibling experiment, not the study's own: MLflow's UI, grouping runs by a tag (``method``),
+    puts every run without that tag into one "Unassigned" group whose runs it charts one by one
+    (MLflow 3.18's group-row utilities, ``isRemainingRunsGroup``; mlflow/mlflow#21129), so a report
+    run there is an entry of every grouped chart (issue #15). No tag or metric of a run keeps it out
+    of a grouping; another experiment does. It stays findable: it sorts next to the study's
+    experiment in the UI's list, and the study's experiment says where it is, in its description
+    (unless it has one already) and in tag `REPORT_EXPERIMENT_TAG`.
+    """
+    client, benchmark_id = open_experiment(uri, experiment)
+    name = report_experiment_name(experiment)
+    report_id = _create_or_get(client, uri, name)
+    benchmark = client.get_experiment(benchmark_id)
+    client.set_experiment_tag(benchmark_id, REPORT_EXPERIMENT_TAG, name)
+    if not benchmark.tags.get(DESCRIPTION_TAG):  # a user's description stays
+        client.set_experiment_tag(
+            benchmark_id,
+            DESCRIPTION_TAG,
+            f"Runs of `harness study` (tag kind=run). The tables and figures rendered from them are the "
+            f"report runs of experiment `{name}`.",
+        )
+    client.set_experiment_tag(report_id, BENCHMARK_EXPERIMENT_TAG, experiment)
+    client.set_experiment_tag(
+        report_id,
+        DESCRIPTION_TAG,
+        f"Report runs (tag kind=report) of experiment `{experiment}`: the tables and figures of a study, "
+        "one run per study selection, a record per render in renders/render-N.json.",
+    )
+    return client, report_id
+
+
 SYSTEM_METRICS_INTERVAL_S = 10.0
 """Seconds between system-metric samples (MLflow's ``$MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL`` overrides it)."""
 SYSTEM_METRICS_SAMPLES = 1

@@ -15,6 +15,15 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
+from harness.tracking import (
+    BENCHMARK_EXPERIMENT_TAG,
+    REPORT_EXPERIMENT_TAG,
+    create_run,
+    open_experiment,
+    open_report_experiment,
+    sqlite_path,
+    user_name,
+)
 
 SLOW_TOY = ["--set", "schedule.num_iterations=5", "--set", "schedule.num_train_steps_per_itr=150"]
 
@@ -125,3 +134,26 @@ def test_killed_run_resumes_in_the_same_run_without_duplicate_steps(mlflow_uri: 
     # the resumed run logged exactly what an uninterrupted run logs
     assert main(_cli(mlflow_uri, tmp_path / "fresh", "--experiment", "fresh", *SLOW_TOY)) == 0
     assert hist == _history(client, _only_run(client, "fresh").info.run_id)
+
+
+def test_report_runs_live_in_a_sibling_experiment_that_the_study_experiment_names(mlflow_uri: str) -> None:
+    client, study_id = open_experiment(mlflow_uri, "paper-table-ml1")
+    client.set_experiment_tag(study_id, "mlflow.note.content", "my own notes")  # a user's description stays
+    _, other_id = open_experiment(mlflow_uri, "ablation")
+    _, report_id = open_report_experiment(mlflow_uri, "paper-table-ml1")
+    assert open_report_experiment(mlflow_uri, "paper-table-ml1")[1] == report_id  # found again, not duplicated
+    report = client.get_experiment(report_id)
+    assert report.name == "paper-table-ml1-reports" and report.tags[BENCHMARK_EXPERIMENT_TAG] == "paper-table-ml1"
+    assert "paper-table-ml1" in report.tags["mlflow.note.content"]
+    assert report.artifact_location == (sqlite_path(mlflow_uri).parent / "mlartifacts" / report.name).as_uri()
+    study = client.get_experiment(study_id)
+    assert study.tags[REPORT_EXPERIMENT_TAG] == report.name and study.tags["mlflow.note.content"] == "my own notes"
+    open_report_experiment(mlflow_uri, "ablation")
+    assert "`ablation-reports`" in client.get_experiment(other_id).tags["mlflow.note.content"]
+
+    run_id = create_run(client, report_id, "report-paper_table", {"kind": "report"})
+    run = client.get_run(run_id)
+    assert run.data.tags["mlflow.source.name"] and run.data.tags["mlflow.user"] == user_name()
+    assert run.data.tags["kind"] == "report" and run.data.tags["mlflow.runName"] == "report-paper_table"
+    # grouping the study's runs by method can only meet runs of the study's experiment
+    assert client.search_runs([study_id]) == []

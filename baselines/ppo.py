@@ -8,6 +8,10 @@ with "proper time limits" (a time-limit cut bootstraps, a true terminal does not
 
 Shapes: B sequences (trials) of T steps; per-step scalars are [B, T], vectors [B, T, *].
 Trials are zero-padded to the longest one; ``mask`` [B, T] is 1.0 on real steps.
+
+Device (docs/device.md): everything here works on its inputs' device and reads nothing back to
+the host; the statistics of an update are 0-dim tensors. The one data-dependent shape of an
+update is the set of real steps (`real_rows`), found once per ``learn``.
 """
 
 from __future__ import annotations
@@ -184,23 +188,33 @@ def normalize(x: Tensor, mask: Tensor) -> Tensor:
     return (x - mean) / (var.sqrt() + 1e-8)
 
 
-def explained_variance(values: Tensor, returns: Tensor, mask: Tensor) -> float:
-    """1 − Var(R − V) / Var(R) over real steps; 1 is a perfect critic, ≤ 0 no better than a constant."""
+def explained_variance(values: Tensor, returns: Tensor, mask: Tensor) -> Tensor:
+    """1 − Var(R − V) / Var(R) over real steps (0-dim); 1 is a perfect critic, ≤ 0 no better than a
+    constant, NaN where the returns do not vary."""
     var_r = masked_mean((returns - masked_mean(returns, mask)).pow(2), mask)
     res = returns - values
     var_res = masked_mean((res - masked_mean(res, mask)).pow(2), mask)
-    return float(1.0 - var_res / var_r) if var_r > 0 else float("nan")
+    return torch.where(var_r > 0, 1.0 - var_res / var_r, torch.full_like(var_r, float("nan")))
+
+
+def real_rows(mask: Tensor) -> Tensor:
+    """Flat indices [n] of the real steps of ``mask`` [B, T], in row-major order: ``x.flatten(0, 1)[rows]``
+    is ``x[mask.bool()]``. Its length is data-dependent, so on CUDA this is a host sync: call it once
+    per ``learn`` and reuse it (``rows.numel()`` is then the number of real steps, known on the host)."""
+    return mask.flatten().nonzero().squeeze(1)
 
 
 # ---- running statistics ------------------------------------------------------------------------
 
 
 class RunningMeanStd:
-    """Running mean and variance of [N, D] samples (Chan et al.'s parallel update), in float64."""
+    """Running mean and variance of [N, D] samples (Chan et al.'s parallel update), in float64 on ``device``;
+    the sample count is a host float (it depends only on shapes)."""
 
-    def __init__(self, dim: int) -> None:
-        self.mean = torch.zeros(dim, dtype=torch.float64)
-        self.var = torch.ones(dim, dtype=torch.float64)
+    def __init__(self, dim: int, device: torch.device | str = "cpu") -> None:
+        self.device = torch.device(device)
+        self.mean = torch.zeros(dim, dtype=torch.float64, device=self.device)
+        self.var = torch.ones(dim, dtype=torch.float64, device=self.device)
         self.count = 1e-4  # as in OpenAI baselines: the first batch almost replaces the (0, 1) init
         self._refresh()
 
@@ -230,13 +244,18 @@ class RunningMeanStd:
         return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.mean, self.var, self.count = state["mean"].clone(), state["var"].clone(), float(state["count"])
+        # checkpoints load onto the CPU: the statistics go back to the normaliser's device
+        self.mean, self.var = state["mean"].to(self.device, copy=True), state["var"].to(self.device, copy=True)
+        self.count = float(state["count"])
         self._refresh()
 
 
-def scale_rewards(rewards: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOConfig) -> Tensor:
+def scale_rewards(
+    rewards: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOConfig, rows: Tensor | None = None
+) -> Tensor:
     """VecNormalize-style reward scaling for PPO: update the running variance of the discounted
-    return ret_t = γ·ret_{t−1} + r_t (zero at each trial start), then return r / std(ret), clipped."""
+    return ret_t = γ·ret_{t−1} + r_t (zero at each trial start), then return r / std(ret), clipped.
+    ``rows``: `real_rows` of ``mask``, if the caller already has them."""
     if not cfg.normalize_rewards:
         return rewards
     ret = torch.zeros_like(rewards[:, 0])
@@ -244,8 +263,9 @@ def scale_rewards(rewards: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOCo
     for t in range(rewards.shape[1]):  # a forward scan, once per update
         ret = cfg.discount * ret + rewards[:, t]
         rets[:, t] = ret
-    rms.update(rets[mask.bool()].reshape(-1, 1))
-    scale = float((rms.var[0] + 1e-8).sqrt())
+    rows = real_rows(mask) if rows is None else rows
+    rms.update(rets.flatten()[rows].reshape(-1, 1))
+    scale = (rms.var[0] + 1e-8).sqrt()  # a 0-dim tensor, not a float: no sync (the same numbers on the CPU)
     return (rewards / scale).clamp(-cfg.reward_clip, cfg.reward_clip)
 
 
@@ -280,16 +300,22 @@ class PPOData:
 
 
 def prepare_trials(
-    rewards: Tensor, values: Tensor, old_log_prob: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOConfig
+    rewards: Tensor,
+    values: Tensor,
+    old_log_prob: Tensor,
+    mask: Tensor,
+    rms: RunningMeanStd,
+    cfg: PPOConfig,
+    rows: Tensor | None = None,
 ) -> PPOData:
     """Advantages and value targets for whole trials, each one long episode of the BAMDP.
 
     Episode boundaries inside a trial are not boundaries for GAE (RL², garage
     ``_concatenate_episodes``; variBAD's ``done`` is the BAMDP's): returns and advantages flow
     across them. The trial's last step is terminal: the meta-objective is the return of a
-    fixed number of episodes, nothing follows it.
+    fixed number of episodes, nothing follows it. ``rows``: `real_rows` of ``mask``, if known.
     """
-    scaled = scale_rewards(rewards, mask, rms, cfg) * mask
+    scaled = scale_rewards(rewards, mask, rms, cfg, rows) * mask
     values = values * mask
     end = trial_last_step(mask)
     adv = gae(scaled, values, end, torch.zeros_like(end), torch.zeros_like(values), cfg.discount, cfg.gae_lambda)
@@ -310,15 +336,18 @@ def ppo_update(
     num_epochs: int,
     num_minibatches: int,
     generator: torch.Generator,
-) -> dict[str, float]:
+) -> dict[str, Tensor]:
     """``num_epochs`` passes over the trials in ``num_minibatches`` shuffled minibatches of whole
-    trials (recurrent PPO keeps sequences intact); one Adam step per minibatch on ``params`` only."""
+    trials (recurrent PPO keeps sequences intact); one Adam step per minibatch on ``params`` only.
+
+    Returns the means over the minibatch steps as 0-dim tensors, with no host sync (issue #10); they
+    are summed in float64, which is exactly what summing Python floats did before."""
     num_trials = data.mask.shape[0]
     check(1 <= num_minibatches <= num_trials, f"{num_minibatches} minibatches for {num_trials} trials")
-    sums: dict[str, float] = {}
+    sums: dict[str, Tensor] = {}
     steps = 0
     for _ in range(num_epochs):
-        for index in torch.randperm(num_trials, generator=generator).chunk(num_minibatches):
+        for index in torch.randperm(num_trials, generator=generator, device=generator.device).chunk(num_minibatches):
             log_prob, entropy, values = evaluate(index)
             losses = ppo_losses(
                 log_prob,
@@ -336,15 +365,16 @@ def ppo_update(
             grad_norm = nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             step = {
-                "loss/policy": losses.policy.item(),
-                "loss/value": losses.value.item(),
-                "entropy": losses.entropy.item(),
-                "approx_kl": losses.approx_kl.item(),
-                "clip_fraction": losses.clip_fraction.item(),
-                "grad_norm": float(grad_norm),
+                "loss/policy": losses.policy,
+                "loss/value": losses.value,
+                "entropy": losses.entropy,
+                "approx_kl": losses.approx_kl,
+                "clip_fraction": losses.clip_fraction,
+                "grad_norm": grad_norm,
             }
             for k, v in step.items():
-                sums[k] = sums.get(k, 0.0) + v
+                v = v.detach().double()
+                sums[k] = sums[k] + v if k in sums else v
             steps += 1
     out = {k: v / max(steps, 1) for k, v in sums.items()}
     out["explained_variance"] = explained_variance(data.old_values, data.returns, data.mask)
@@ -416,18 +446,34 @@ def sample_action(mean: Tensor, log_std: Tensor, deterministic: bool, generator:
     """u = mean (deterministic) or mean + σ·ε, ε ~ N(0, I) drawn from ``generator``."""
     if deterministic:
         return mean
-    return mean + log_std.exp() * torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+    return mean + log_std.exp() * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+
+
+def host_actions(u: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The raw samples u [E, A] fetched to the host in one copy, and the actions the envs execute,
+    clip(u, −1, 1) (computed there: the same numbers as clamping on the device)."""
+    raw = u.cpu().numpy()
+    return raw, np.clip(raw, -1.0, 1.0)
+
+
+def step_to_device(device: torch.device, *arrays: np.ndarray) -> tuple[Tensor, ...]:
+    """Per-slot arrays of one env step ([E] or [E, d_i]) as float32 tensors [E, d_i] on ``device``,
+    moved in one host→device copy (concatenated on the host, split on the device)."""
+    parts = [np.asarray(a, np.float32).reshape(len(a), -1) for a in arrays]
+    both = torch.as_tensor(np.concatenate(parts, axis=1), device=device)
+    return tuple(both.split([p.shape[1] for p in parts], dim=1))
 
 
 class RawActionRecorder:
-    """Per slot, the raw Gaussian samples u of every observed (active) step since ``reset``."""
+    """Per slot, the raw Gaussian samples u of every observed (active) step since ``reset``, kept on the
+    host: ``act`` fetches u (one copy per step) and clips it there, so recording costs no second copy."""
 
     def reset(self, num_envs: int) -> None:
         self.num_envs = num_envs
         self._steps: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def record(self, u: Tensor, active: np.ndarray) -> None:
-        self._steps.append((u.numpy().copy(), np.asarray(active, bool).copy()))
+    def record(self, u: np.ndarray, active: np.ndarray) -> None:
+        self._steps.append((np.array(u, np.float32), np.asarray(active, bool).copy()))
 
     def per_slot(self) -> list[np.ndarray]:
         if not self._steps:

@@ -29,16 +29,20 @@ from baselines.ppo import (
     gaussian_entropy,
     gaussian_log_prob,
     gru_step,
+    host_actions,
     init_gru,
     learning_rate,
     ppo_update,
     prepare_trials,
     previous_step,
+    real_rows,
     sample_action,
     set_learning_rate,
+    step_to_device,
     tanh_mlp,
 )
 from metacard.core.config import check
+from metacard.core.device import restore_generator
 from metacard.core.method import MethodSpec
 from metacard.core.protocols import NO_REPLAY, TrialBatch
 from metacard.core.types import TrainBatch, TransitionBatch
@@ -111,7 +115,10 @@ class RL2Net(nn.Module):
 
 
 class RL2Agent:
-    """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the GRU state [E, hidden_size]."""
+    """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the GRU state [E, hidden_size].
+
+    Everything lives on ``device``, the training generator's (docs/device.md): the network is
+    initialised on the CPU (the same weights on every device) and moved there."""
 
     def __init__(self, cfg: RL2Config, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg = cfg
@@ -120,14 +127,15 @@ class RL2Agent:
         self.data_spec = NO_REPLAY
         self.generator = generator
         """Training stream (minibatch shuffling); acting draws come from ``reset``'s generator."""
-        self.net = RL2Net(obs_dim, act_dim, cfg)
+        self.device = generator.device
+        self.net = RL2Net(obs_dim, act_dim, cfg).to(self.device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps)
-        self.obs_rms = RunningMeanStd(obs_dim)
-        self.ret_rms = RunningMeanStd(1)
+        self.obs_rms = RunningMeanStd(obs_dim, self.device)
+        self.ret_rms = RunningMeanStd(1, self.device)
         self.recorder = RawActionRecorder()
         self.num_ppo_updates = 0
         """PPO updates done (the learning-rate annealing's k)."""
-        self.reset(1, torch.Generator().manual_seed(0))
+        self.reset(1, torch.Generator(self.device).manual_seed(0))
 
     # ---- acting -------------------------------------------------------------------------------
     def _norm_obs(self, obs: Tensor) -> Tensor:
@@ -136,21 +144,21 @@ class RL2Agent:
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         """A new task in every slot: a new trial, so the GRU state and previous-step inputs are zeroed."""
         self._act_rng = generator
-        self.h = torch.zeros(num_envs, self.cfg.hidden_size)
-        self.prev_act = torch.zeros(num_envs, self.act_dim)
-        self.prev_rew = torch.zeros(num_envs, 1)
-        self.new_episode = torch.zeros(num_envs, 1)
-        self._pending: tuple[Tensor, Tensor] | None = None
+        self.h = torch.zeros(num_envs, self.cfg.hidden_size, device=self.device)
+        self.prev_act = torch.zeros(num_envs, self.act_dim, device=self.device)
+        self.prev_rew = torch.zeros(num_envs, 1, device=self.device)
+        self.new_episode = torch.zeros(num_envs, 1, device=self.device)
+        self._pending: tuple[Tensor, np.ndarray] | None = None
         self.recorder.reset(num_envs)
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.no_grad():
-            o = self._norm_obs(torch.as_tensor(obs, dtype=torch.float32))
+            o = self._norm_obs(torch.as_tensor(obs, dtype=torch.float32, device=self.device))
             h = self.net.step(self.net.inputs(o, self.new_episode, self.prev_act, self.prev_rew), self.h)
             mean, log_std, _ = self.net.heads(h)
-            u = sample_action(mean, log_std, deterministic, self._act_rng)
-        self._pending = (h, u)  # committed by ``observe`` for the slots that really stepped
-        return u.clamp(-1.0, 1.0).numpy()
+            raw, act = host_actions(sample_action(mean, log_std, deterministic, self._act_rng))
+        self._pending = (h, raw)  # committed by ``observe`` for the slots that really stepped
+        return act
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
@@ -159,20 +167,21 @@ class RL2Agent:
             raise RuntimeError("observe() without a preceding act()")
         h, u = self._pending
         self._pending = None
-        on = torch.as_tensor(np.asarray(active, bool))
-        self.h = torch.where(on[:, None], h, self.h)
-        self.prev_act[on] = torch.as_tensor(act, dtype=torch.float32)[on]
-        self.prev_rew[on] = torch.as_tensor(np.asarray(rew, np.float32).reshape(-1, 1))[on]
-        self.new_episode[on] = 0.0
+        act_t, rew_t, on = step_to_device(self.device, act, rew, active)  # one copy for all slots
+        on = on > 0.5  # [E, 1]; torch.where, not boolean indexing, which would sync on CUDA
+        self.h = torch.where(on, h, self.h)
+        self.prev_act = torch.where(on, act_t, self.prev_act)
+        self.prev_rew = torch.where(on, rew_t, self.prev_rew)
+        self.new_episode = self.new_episode.masked_fill(on, 0.0)
         self.recorder.record(u, active)
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         """The trial goes on: the GRU state is kept whatever ``infer`` says; the next input carries d = 1."""
-        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64))] = 1.0
+        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64), device=self.device)] = 1.0
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the state of ``slots`` by the GRU state after reading ``context`` [n, N, *] as one episode."""
-        idx = torch.as_tensor(np.asarray(slots, np.int64))
+        idx = torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
         with torch.no_grad():
             prev_act = F.pad(context.act[:, :-1], (0, 0, 1, 0))
             prev_rew = F.pad(context.rew[:, :-1], (0, 0, 1, 0))
@@ -184,7 +193,7 @@ class RL2Agent:
         self.new_episode[idx] = 1.0
 
     def belief_mean(self) -> np.ndarray:
-        return self.h.numpy().copy()
+        return self.h.cpu().numpy().copy()
 
     def raw_actions(self) -> list[np.ndarray]:
         return self.recorder.per_slot()
@@ -200,10 +209,12 @@ class RL2Agent:
         mean, log_std, value = self.net.heads(self.net.unroll(x))
         return gaussian_log_prob(raw_act, mean, log_std), gaussian_entropy(log_std), value
 
-    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, float]:
+    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, Tensor | float]:
+        """PPO on ``trials`` (on ``device``); 0-dim tensor statistics, nothing read back to the host."""
+        rows = real_rows(trials.mask)  # the real steps, found once (their count is data-dependent)
         with torch.no_grad():  # the behaviour policy: the parameters that collected the trials
             old_log_prob, _, old_values = self.policy_terms(self.sequence_inputs(trials), trials.raw_act)
-        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo)
+        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo, rows)
 
         def evaluate(index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
             # recompute the embeddings with the graph: PPO trains embeddings, GRU and heads end to end
@@ -211,7 +222,8 @@ class RL2Agent:
 
         lr = learning_rate(self.cfg.ppo, self.num_ppo_updates)
         set_learning_rate(self.optimizer, lr)  # one optimiser: embeddings, GRU and heads anneal together
-        stats = ppo_update(
+        stats: dict[str, Tensor | float] = {}
+        stats |= ppo_update(
             evaluate,
             list(self.net.parameters()),
             self.optimizer,
@@ -223,13 +235,13 @@ class RL2Agent:
         )
         # observation statistics move only after the update, so collection and the PPO ratios saw the same ones
         if self.cfg.normalize_obs:
-            self.obs_rms.update(trials.obs[trials.mask.bool()])
+            self.obs_rms.update(trials.obs.flatten(0, 1)[rows])
         self.num_ppo_updates += 1
-        stats["policy_std"] = float(self.net.pi.log_std.detach().exp().mean())
+        stats["policy_std"] = self.net.pi.log_std.detach().exp().mean()
         stats["lr"] = lr
         return stats
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         raise TypeError("RL² learns from whole trials: use learn(TrialBatch, ...) (harness.onpolicy.OnPolicyTrainer)")
 
     # ---- checkpointing ------------------------------------------------------------------------
@@ -243,12 +255,13 @@ class RL2Agent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Accepts CPU tensors (checkpoints load onto the CPU): each goes to the agent's device."""
         self.num_ppo_updates = int(state.get("num_ppo_updates", 0))
         self.net.load_state_dict(state["nets"]["net"])
         self.optimizer.load_state_dict(state["optimizers"]["net"])
         self.obs_rms.load_state_dict(state["normalizers"]["obs"])
         self.ret_rms.load_state_dict(state["normalizers"]["ret"])
-        self.generator.set_state(state["generator"])
+        restore_generator(self.generator, state["generator"])
 
 
 RL2_BUDGETS = {

@@ -10,6 +10,9 @@ learning are separate calls; the loop holds no method logic and computes no loss
 The agent's recurrent state is reset only when a trial starts (``agent.reset``); between the
 episodes of a trial ``end_episode`` marks the boundary. The Gaussian samples behind the clipped
 actions are recorded agent-side (``raw_actions``), everything else comes from the rollout.
+
+Device (docs/device.md): the trials go to ``agent.device`` once per iteration (one copy per field),
+the torch streams live there, and ``learn``'s statistics are fetched in one device→host copy.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from harness.protocol import EvalResult, eval_metrics, eval_tasks, evaluate_spli
 from harness.schedule import IterationLog, OnPolicySchedule
 from harness.suites.base import TaskSuite
 from harness.vec_env import VecMetaEnv
+from metacard.core.device import fetch_means, restore_generator
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import numpy_stream, torch_stream
 
@@ -33,8 +37,9 @@ NUMPY_STREAMS = ("collect", "tasks", "eval")
 TORCH_STREAMS = ("collect_act", "eval_act")
 
 
-def trials_from_rollout(out: Rollout, raw_actions: list[np.ndarray]) -> TrialBatch:
-    """One trial per slot of ``out`` (its episodes in order), zero-padded into [E, L, *] tensors."""
+def trials_from_rollout(out: Rollout, raw_actions: list[np.ndarray], device: torch.device | str = "cpu") -> TrialBatch:
+    """One trial per slot of ``out`` (its episodes in order), zero-padded into [E, L, *] tensors on
+    ``device`` (padded on the host, then one host→device copy per field)."""
     lengths = [t["obs"].shape[0] for t in out.transitions]
     for slot, (n, raw) in enumerate(zip(lengths, raw_actions, strict=True)):
         if raw.shape[0] != n:
@@ -55,7 +60,10 @@ def trials_from_rollout(out: Rollout, raw_actions: list[np.ndarray]) -> TrialBat
         raw[s, :n] = raw_actions[s]
         mask[s, :n] = 1.0
         episode_end[s, np.cumsum([ep.length for ep in out.episodes[s]]) - 1] = 1.0
-    t = torch.as_tensor
+
+    def t(arr: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(arr, device=device)
+
     return TrialBatch(
         obs=t(pad("obs")),
         act=t(pad("act")),
@@ -86,7 +94,7 @@ class OnPolicyTrainer:
         slots = max(sch.num_tasks, min(len(suite.train_tasks), 10), len(n_eval))
         self.vec = VecMetaEnv([probe] + [suite.make_env() for _ in range(slots - 1)], cfg.horizon)
         self.rngs = {n: numpy_stream(cfg.seed, n) for n in NUMPY_STREAMS}
-        self.generators = {n: torch_stream(cfg.seed, n) for n in TORCH_STREAMS}
+        self.generators = {n: torch_stream(cfg.seed, n, agent.device) for n in TORCH_STREAMS}
         self.iteration = 0  # completed iterations
         self.env_steps = 0
 
@@ -112,7 +120,7 @@ class OnPolicyTrainer:
             between_episodes=lambda slots, _done: self.agent.end_episode(slots, infer=True),
         )
         self.env_steps += out.num_steps
-        return trials_from_rollout(out, self.agent.raw_actions()), out
+        return trials_from_rollout(out, self.agent.raw_actions(), self.agent.device), out
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self) -> dict[str, EvalResult]:
@@ -126,7 +134,8 @@ class OnPolicyTrainer:
         steps0 = self.env_steps
         trials, out = self.collect(self.sample_tasks())
         t1 = clock()
-        metrics = {f"train/{k}": v for k, v in self.agent.learn(trials, sch.num_epochs, sch.num_minibatches).items()}
+        stats = self.agent.learn(trials, sch.num_epochs, sch.num_minibatches)
+        metrics = fetch_means(stats, 1, prefix="train/")  # the iteration's one device→host copy of statistics
         t2 = clock()
         self.iteration += 1
         evals = self.evaluate() if self.iteration % sch.eval_every == 0 or self.iteration == sch.num_iterations else {}
@@ -162,7 +171,7 @@ class OnPolicyTrainer:
         for n, s in state["rngs"].items():
             self.rngs[n].bit_generator.state = s
         for n, s in state["generators"].items():
-            self.generators[n].set_state(s)
+            restore_generator(self.generators[n], s)  # a state from another device type reseeds (docs/device.md)
 
     def total_env_steps(self) -> int:
         """Training env steps of the whole run if no episode terminates early (an upper bound)."""

@@ -1,7 +1,8 @@
-"""The on-policy loop: trial batches, schedules per budget, determinism, bit-identical resume, tracking."""
+"""The on-policy loop: trial batches, schedules per budget, determinism, bit-identical resume, tracking, devices."""
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from pathlib import Path
@@ -16,11 +17,12 @@ from harness.budgets import schedule_for
 from harness.cli import main
 from harness.collect import Episode, Rollout
 from harness.config import resolve
-from harness.onpolicy import OnPolicySchedule, trials_from_rollout
+from harness.onpolicy import TORCH_STREAMS, OnPolicySchedule, trials_from_rollout
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
 from metacard.core.seeding import seed_torch_init, torch_stream
+from tests.test_ppo import count_syncs
 
 METHODS = ("rl2", "varibad")
 
@@ -62,6 +64,8 @@ def test_trials_from_rollout_pads_trials_and_marks_episode_ends() -> None:
     assert trials.num_steps == 8 and trials.select(torch.tensor([1])).num_trials == 1
     with pytest.raises(RuntimeError, match="recorded"):
         trials_from_rollout(out, [raw[0], raw[0]])
+    on_device = trials_from_rollout(out, raw, "meta")  # the agent's device, wherever that is
+    assert {getattr(on_device, f).device.type for f in on_device.__dataclass_fields__} == {"meta"}
 
 
 def test_schedules_match_the_protocol_and_the_paper_budget_uses_each_methods_values() -> None:
@@ -139,3 +143,34 @@ def test_harness_run_tracks_an_on_policy_run_like_any_other(method: str, mlflow_
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/test/return")]
     assert len(steps) == 2 and steps == sorted(steps) and steps[0] > 0
     assert {"config.json", "latents.npz", "checkpoints"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_loop_streams_live_on_the_agents_device_and_metrics_come_back_in_one_fetch(method: str) -> None:
+    trainer = _build(method)
+    assert {trainer.generators[n].device for n in TORCH_STREAMS} == {trainer.agent.device}
+    with count_syncs() as calls:
+        log = trainer.run_iteration(time.perf_counter)
+    trainer.close()
+    learn_fetches = [c for c in calls if c.startswith("device.py")]
+    assert [c.split()[-1] for c in learn_fetches] == ["cpu", "tolist"]  # fetch_means: all of learn's statistics
+    assert all(isinstance(v, float) for v in log.metrics.values()) and "train/loss/policy" in log.metrics
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_generator_state_from_another_device_type_resumes_deterministically(method: str) -> None:
+    """A CUDA checkpoint resumed on the CPU: its 16-byte Philox states cannot be set, the streams are reseeded."""
+    first = _build(method)
+    first.run_iteration(time.perf_counter)
+    state = first.state_dict()
+    first.close()
+    foreign = torch.arange(16, dtype=torch.uint8)
+    state["generators"] = {n: foreign for n in state["generators"]}
+    state["agent"]["generator"] = foreign
+    runs = []
+    for _ in range(2):
+        resumed = _build(method)
+        resumed.load_state_dict(copy.deepcopy(state))  # Adam steps the loaded tensors in place
+        runs.append(_metrics(resumed.run_iteration(time.perf_counter)))
+        resumed.close()
+    assert runs[0] == runs[1]

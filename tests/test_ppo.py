@@ -1,8 +1,13 @@
-"""The shared PPO core: GAE and the clipped losses against hand computations, trial handling, one update."""
+"""The shared PPO core: GAE and the clipped losses against hand computations, trial handling, one update,
+and the device contract's pieces (no host sync in an update, one host→device copy per acting call)."""
 
 from __future__ import annotations
 
 import math
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,15 +17,77 @@ from baselines.ppo import (
     PPOConfig,
     PPOData,
     RunningMeanStd,
+    explained_variance,
     gae,
     gaussian_entropy,
     gaussian_log_prob,
+    host_actions,
     ppo_losses,
     ppo_update,
     prepare_trials,
+    real_rows,
     scale_rewards,
+    step_to_device,
     trial_last_step,
 )
+
+PROJECT = tuple(str(Path(__file__).resolve().parents[1] / d) for d in ("metacard", "baselines", "harness"))
+SYNCS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
+
+
+def _from_project() -> bool:
+    return sys._getframe(2).f_code.co_filename.startswith(PROJECT)
+
+
+@contextmanager
+def count_syncs() -> Iterator[list[str]]:
+    """Calls of value-reading Tensor methods made from the project's code, as ``file:line method``."""
+    calls: list[str] = []
+    originals = {name: getattr(torch.Tensor, name) for name in SYNCS}
+
+    def wrap(name: str, original):
+        def counted(self, *args, **kwargs):
+            if _from_project():
+                caller = sys._getframe(1)
+                calls.append(f"{Path(caller.f_code.co_filename).name}:{caller.f_lineno} {name}")
+            return original(self, *args, **kwargs)
+
+        return counted
+
+    for name, original in originals.items():
+        setattr(torch.Tensor, name, wrap(name, original))
+    try:
+        yield calls
+    finally:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, original)
+
+
+@contextmanager
+def count_host_copies(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[str]]:
+    """``torch.as_tensor`` calls on numpy data made from the project's code (each a host→device copy off the CPU)."""
+    calls: list[str] = []
+    original = torch.as_tensor
+
+    def counted(data, *args, **kwargs):
+        if isinstance(data, np.ndarray) and _from_project():
+            calls.append(sys._getframe(1).f_code.co_name)
+        return original(data, *args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(torch, "as_tensor", counted)
+        yield calls
+
+
+@contextmanager
+def default_device_meta() -> Iterator[None]:
+    """A tensor made without ``device=`` becomes a meta tensor, which fails once mixed with the run's CPU ones."""
+    torch.set_default_device("meta")
+    try:
+        yield
+    finally:
+        torch.set_default_device(None)
+
 
 GAMMA, LAM = 0.9, 0.8
 REWARDS = torch.tensor([[1.0, 2.0, 3.0]])
@@ -212,3 +279,109 @@ def test_ppo_config_validates() -> None:
         PPOConfig(clip=1.5)
     with pytest.raises(ValueError, match="value_loss"):
         PPOConfig(value_loss="l1")  # type: ignore[arg-type]
+
+
+def _update_problem():
+    mean = torch.nn.Parameter(torch.zeros(1))
+    u = torch.tensor([[[1.0], [-1.0], [1.0], [-1.0]]]).expand(4, 4, 1).contiguous()
+    adv = torch.tensor([1.0, -1.0, 1.0, -1.0]).expand(4, 4).contiguous()
+    old = gaussian_log_prob(u, torch.zeros_like(u), torch.zeros_like(u))
+    data = PPOData(old, torch.zeros(4, 4), adv, torch.ones(4, 4), torch.ones(4, 4))
+
+    def evaluate(index: torch.Tensor):
+        m = mean.expand_as(u[index])
+        zeros = torch.zeros(len(index), 4)
+        return gaussian_log_prob(u[index], m, torch.zeros_like(m)), zeros, zeros + mean
+
+    return mean, evaluate, data
+
+
+def test_ppo_update_reads_nothing_back_and_returns_0_dim_tensors() -> None:
+    mean, evaluate, data = _update_problem()
+    opt = torch.optim.Adam([mean], lr=0.05)
+    with count_syncs() as calls:
+        stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, torch.Generator().manual_seed(0))
+    assert calls == []
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for v in stats.values())
+    assert {"loss/policy", "grad_norm", "explained_variance"} <= stats.keys()
+
+
+def test_the_sync_counter_counts_reads_from_project_code_only() -> None:
+    from metacard.core.device import fetch_means
+
+    with count_syncs() as calls:
+        torch.ones(()).item()  # from this test file: not counted
+        fetch_means({"x": torch.ones(())}, 1)  # the loop's one fetch: counted
+    assert [c.split()[-1] for c in calls] == ["cpu", "tolist"]
+
+
+def test_the_minibatch_statistics_are_means_summed_in_float64() -> None:
+    """One epoch of two minibatches: each statistic is the float64 mean of the two steps' float32 values,
+    exactly what summing Python floats gave before the statistics stayed on the device."""
+    mean, evaluate, data = _update_problem()
+    opt = torch.optim.Adam([mean], lr=0.05)
+    gen = torch.Generator().manual_seed(0)
+    order = torch.randperm(4, generator=torch.Generator().manual_seed(0)).chunk(2)
+    policy_losses = []
+    probe = [torch.nn.Parameter(mean.detach().clone())]
+    probe_opt = torch.optim.Adam(probe, lr=0.05)
+    for index in order:  # the same two steps by hand
+        u = torch.tensor([[[1.0], [-1.0], [1.0], [-1.0]]]).expand(4, 4, 1)[index]
+        m = probe[0].expand_as(u)
+        losses = ppo_losses(
+            gaussian_log_prob(u, m, torch.zeros_like(m)),
+            data.old_log_prob[index],
+            data.advantages[index],
+            torch.zeros(2, 4) + probe[0],
+            data.old_values[index],
+            data.returns[index],
+            torch.zeros(2, 4),
+            data.mask[index],
+            PPOConfig(),
+        )
+        probe_opt.zero_grad()
+        losses.total(PPOConfig()).backward()
+        torch.nn.utils.clip_grad_norm_(probe, PPOConfig().max_grad_norm)
+        probe_opt.step()
+        policy_losses.append(losses.policy.item())
+    stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 1, 2, gen)
+    assert stats["loss/policy"].dtype == torch.float64
+    assert float(stats["loss/policy"]) == (policy_losses[0] + policy_losses[1]) / 2
+
+
+def test_explained_variance_is_a_tensor_and_nan_where_returns_are_constant() -> None:
+    mask = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    returns = torch.tensor([[1.0, 2.0, 3.0, 50.0]])
+    torch.testing.assert_close(explained_variance(returns, returns, mask), torch.tensor(1.0))
+    # V = mean(R): Var(R − V) = Var(R), so 0
+    torch.testing.assert_close(explained_variance(torch.full((1, 4), 2.0), returns, mask), torch.tensor(0.0))
+    assert torch.isnan(explained_variance(torch.zeros(1, 4), torch.ones(1, 4), mask))
+
+
+def test_real_rows_index_the_real_steps_as_a_boolean_mask_does() -> None:
+    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    x = torch.arange(18.0).reshape(3, 3, 2)
+    rows = real_rows(mask)
+    assert rows.tolist() == [0, 1, 3, 6, 7, 8]
+    torch.testing.assert_close(x.flatten(0, 1)[rows], x[mask.bool()])
+
+
+def test_running_statistics_live_on_their_device_and_load_from_cpu_tensors() -> None:
+    rms = RunningMeanStd(2, "meta")
+    assert rms.mean.device.type == "meta" and rms.var.dtype == torch.float64
+    cpu = RunningMeanStd(2)
+    cpu.update(torch.randn(5, 2, generator=torch.Generator().manual_seed(0)))
+    rms.load_state_dict(cpu.state_dict())
+    assert rms.mean.device.type == "meta" and rms.count == cpu.count
+
+
+def test_a_step_crosses_to_the_device_in_one_copy(monkeypatch: pytest.MonkeyPatch) -> None:
+    act, rew, active = np.ones((3, 2), np.float32), np.arange(3, dtype=np.float32), np.array([True, False, True])
+    with count_host_copies(monkeypatch) as copies:
+        a, r, on = step_to_device(torch.device("cpu"), act, rew, active)
+    assert len(copies) == 1
+    torch.testing.assert_close(a, torch.ones(3, 2))
+    assert r[:, 0].tolist() == [0.0, 1.0, 2.0] and on[:, 0].tolist() == [1.0, 0.0, 1.0]
+    raw, clipped = host_actions(torch.tensor([[-3.0, 0.5], [2.0, -0.25]]))
+    np.testing.assert_array_equal(clipped, [[-1.0, 0.5], [1.0, -0.25]])
+    assert raw[0, 0] == -3.0 and clipped.dtype == np.float32

@@ -1,8 +1,10 @@
-"""RL²: recurrent-state semantics, acting/learning consistency, end-to-end gradients, contract."""
+"""RL²: recurrent-state semantics, acting/learning consistency, end-to-end gradients, contract, device contract."""
 
 from __future__ import annotations
 
 import copy
+import io
+import time
 
 import numpy as np
 import pytest
@@ -14,9 +16,11 @@ from harness.config import resolve
 from harness.onpolicy import trials_from_rollout
 from harness.suites import make_suite
 from harness.trainer import make_trainer
+from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
+from tests.test_ppo import count_host_copies, count_syncs, default_device_meta
 
 OBS, ACT = 2, 2
 
@@ -143,7 +147,7 @@ def test_ppo_trains_rl2_end_to_end_through_the_gru() -> None:
     stats = agent.learn(trials, 2, 1)
     changed = {n for n, p in agent.net.named_parameters() if not torch.equal(before[n], p)}
     assert {"gru.weight_ih_l0", "gru.weight_hh_l0", "state_embed.weight", "pi.mean.weight"} <= changed
-    assert all(np.isfinite(v) for v in stats.values())
+    assert all(np.isfinite(float(v)) for v in stats.values())
 
 
 def test_contract_shapes_update_and_state_dict_round_trip() -> None:
@@ -180,3 +184,52 @@ def test_condition_reads_a_context_as_one_episode() -> None:
     assert torch.count_nonzero(agent.h[1]) == 0 and torch.count_nonzero(agent.h[0]) > 0
     torch.testing.assert_close(agent.prev_act[2], ctx.act[1, -1])
     assert agent.new_episode.squeeze(1).tolist() == [1.0, 0.0, 1.0]
+
+
+def test_learn_reads_nothing_back_to_the_host() -> None:
+    cfg, suite, agent, trainer = _trainer(**{"schedule.num_tasks": 4})
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    with count_syncs() as calls:
+        stats = agent.learn(trials, 2, 2)  # several minibatch steps: the statistics are summed on the device
+    assert calls == []
+    assert {k for k, v in stats.items() if isinstance(v, float)} == {"lr"}
+    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
+
+
+@pytest.mark.parametrize("env", ["point-robot", "door-close"])
+def test_every_tensor_of_a_training_iteration_names_its_device(env: str) -> None:
+    cfg, suite, agent, trainer = _trainer(env=env, **{"schedule.eval_every": 1})
+    try:
+        with default_device_meta():
+            log = trainer.run_iteration(time.perf_counter)  # collection, learn and a meta-test
+    finally:
+        trainer.close()
+    assert log.evals and np.isfinite(log.metrics["train/loss/policy"])
+    assert agent.device == torch.device("cpu") and agent.h.device == agent.device
+
+
+def test_acting_makes_one_host_to_device_copy_per_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    agent = _agent()
+    agent.reset(3, torch.Generator().manual_seed(1))
+    obs = np.ones((3, OBS), np.float32)
+    with count_host_copies(monkeypatch) as copies:
+        act = agent.act(obs, deterministic=False)
+        agent.observe(obs, act, np.ones(3, np.float32), obs, np.array([True, False, True]))
+    assert copies == ["act", "step_to_device"]
+
+
+def test_a_checkpointed_agent_loaded_from_cpu_tensors_learns_identically() -> None:
+    cfg, suite, agent, trainer = _trainer()
+    trainer.run_iteration(lambda: 0.0)  # moved weights, optimiser state, normalisers and generator
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    _, _, clone, other = _trainer()
+    other.close()
+    clone.load_state_dict(torch.load(buffer, map_location="cpu", weights_only=True))
+    assert fetch_means(clone.learn(trials, 2, 1), 1) == fetch_means(agent.learn(trials, 2, 1), 1)
+    for (name, p), q in zip(agent.net.named_parameters(), clone.net.parameters(), strict=True):
+        assert torch.equal(p, q), name

@@ -31,16 +31,20 @@ from baselines.ppo import (
     gaussian_entropy,
     gaussian_log_prob,
     gru_step,
+    host_actions,
     init_gru,
     learning_rate,
     ppo_update,
     prepare_trials,
     previous_step,
+    real_rows,
     sample_action,
     set_learning_rate,
+    step_to_device,
     tanh_mlp,
 )
 from metacard.core.config import check
+from metacard.core.device import restore_generator
 from metacard.core.method import MethodSpec, TaskChanges
 from metacard.core.nets import MLP
 from metacard.core.protocols import NO_REPLAY, TrialBatch
@@ -249,15 +253,16 @@ def subsample(valid: Tensor, k: int | None, generator: torch.Generator) -> tuple
     """
     n, size = valid.shape
     if k is None or k >= size:
-        return torch.arange(size).expand(n, size), valid
-    scores = torch.rand(valid.shape, generator=generator) + 2.0 * valid  # valid entries outrank all others
+        return torch.arange(size, device=valid.device).expand(n, size), valid
+    # valid entries outrank all others
+    scores = torch.rand(valid.shape, generator=generator, device=valid.device) + 2.0 * valid
     index = scores.topk(k, dim=1).indices
     return index, valid.gather(1, index)
 
 
 def take(x: Tensor, index: Tensor) -> Tensor:
     """Rows ``index`` [n, k] of each sequence in ``x`` [n, K, *] -> [n, k, *]."""
-    return x[torch.arange(x.shape[0]).unsqueeze(1), index]
+    return x[torch.arange(x.shape[0], device=x.device).unsqueeze(1), index]
 
 
 @dataclass(frozen=True)
@@ -276,53 +281,120 @@ class ELBOTerms:
 
 
 class TrialBuffer:
-    """The VAE buffer: the most recent ``capacity`` trials (FIFO), each kept at its own length."""
+    """The VAE buffer: the most recent ``capacity`` trials (FIFO) as device tensors [rows, L, *], L the
+    longest trial added so far (zero after each trial's end), with their lengths [rows] (long).
+
+    Rows are allocated as trials arrive (doubling, up to ``capacity``). Trials go in as ring slices and
+    batches come out by indexing with a device permutation: adding and sampling read nothing back to
+    the host, so a sampled batch is padded to L rather than to its own longest trial (the same batch
+    wherever all trials have the same length: no early terminations).
+    """
 
     FIELDS = tuple(f.name for f in dataclasses.fields(TrialBatch) if f.name != "mask")
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, device: torch.device | str = "cpu") -> None:
         self.capacity = capacity
-        self.trials: list[dict[str, Tensor]] = []
+        self.device = torch.device(device)
+        self.storage: dict[str, Tensor] = {}
+        self.lengths = torch.zeros(0, dtype=torch.long, device=self.device)
+        self.size = 0  # trials held
         self.next = 0  # slot the next trial overwrites once full
         self.frames_added = 0
 
     def __len__(self) -> int:
-        return len(self.trials)
+        return self.size
 
-    def add(self, batch: TrialBatch) -> None:
-        lengths = batch.mask.sum(1).long().tolist()
-        for e, n in enumerate(lengths):
-            trial = {f: getattr(batch, f)[e, :n].clone() for f in self.FIELDS}
-            if len(self.trials) < self.capacity:
-                self.trials.append(trial)
+    @property
+    def max_length(self) -> int:
+        """L: the longest trial added so far (0 when empty)."""
+        return next(iter(self.storage.values())).shape[1] if self.storage else 0
+
+    def _reserve(self, rows: int, like: TrialBatch) -> None:
+        """Room for ``rows`` trials as long as those of ``like``, keeping what is stored."""
+        have_rows, have_length, length = self.lengths.shape[0], self.max_length, like.mask.shape[1]
+        if rows <= have_rows and length <= have_length:
+            return
+        new_rows = have_rows if rows <= have_rows else min(self.capacity, max(rows, 2 * have_rows))
+        new_length = max(length, have_length)
+        storage = {}
+        for f in self.FIELDS:
+            x = getattr(like, f)
+            storage[f] = torch.zeros(new_rows, new_length, *x.shape[2:], dtype=x.dtype, device=self.device)
+            if f in self.storage:
+                storage[f][:have_rows, :have_length] = self.storage[f]
+        self.storage = storage
+        lengths = torch.zeros(new_rows, dtype=torch.long, device=self.device)
+        lengths[:have_rows] = self.lengths
+        self.lengths = lengths
+
+    def add(self, batch: TrialBatch, num_frames: int) -> None:
+        """The trials of ``batch``, with ``num_frames`` real steps in all (the caller knows it: `real_rows`)."""
+        e = batch.num_trials
+        keep = min(e, self.capacity)  # trials the batch itself pushes out never enter
+        self._reserve(min(self.capacity, self.size + keep), batch)
+        first, start = e - keep, (self.next + e - keep) % self.capacity
+        mask = batch.mask[first:]
+        for f in self.FIELDS:
+            x = getattr(batch, f)[first:]
+            self._put(self.storage[f], start, x * (mask if x.dim() == 2 else mask.unsqueeze(-1)))  # zero padding
+        self._put(self.lengths, start, mask.sum(1).long())
+        self.size = min(self.capacity, self.size + e)
+        self.next = (self.next + e) % self.capacity
+        self.frames_added += num_frames
+
+    def _put(self, dest: Tensor, start: int, x: Tensor) -> None:
+        """Rows ``start``, ``start + 1``, … (mod capacity) of ``dest`` := ``x`` (zero after its length):
+        at most two slice copies, no index tensor."""
+        head = min(x.shape[0], self.capacity - start)
+        for first, part in ((start, x[:head]), (0, x[head:])):
+            if part.shape[0] == 0:
+                continue
+            rows = dest[first : first + part.shape[0]]
+            if dest.dim() == 1:
+                rows.copy_(part)
             else:
-                self.trials[self.next] = trial
-            self.next = (self.next + 1) % self.capacity
-            self.frames_added += n
+                rows[:, : part.shape[1]] = part
+                rows[:, part.shape[1] :] = 0.0
 
     def sample(self, num_trials: int, generator: torch.Generator) -> TrialBatch:
-        """``num_trials`` distinct trials (all of them if fewer are stored), zero-padded to the longest."""
-        picks = torch.randperm(len(self.trials), generator=generator)[:num_trials].tolist()
-        chosen = [self.trials[i] for i in picks]
-        longest = max(t["obs"].shape[0] for t in chosen)
-
-        def pad(x: Tensor) -> Tensor:
-            return F.pad(x, (0, 0) * (x.dim() - 1) + (0, longest - x.shape[0]))
-
-        fields = {f: torch.stack([pad(t[f]) for t in chosen]) for f in self.FIELDS}
-        mask = torch.stack([pad(torch.ones(t["obs"].shape[0])) for t in chosen])
-        return TrialBatch(**fields, mask=mask)
+        """``num_trials`` distinct trials (all of them if fewer are stored), padded to ``max_length``."""
+        picks = torch.randperm(self.size, generator=generator, device=self.device)[:num_trials]
+        fields = {f: self.storage[f][picks] for f in self.FIELDS}
+        steps = torch.arange(self.max_length, device=self.device)
+        return TrialBatch(**fields, mask=(steps < self.lengths[picks].unsqueeze(1)).float())
 
     def state_dict(self) -> dict[str, Any]:
-        return {"trials": self.trials, "next": self.next, "frames_added": self.frames_added}
+        return {
+            "storage": {f: t[: self.size] for f, t in self.storage.items()},
+            "lengths": self.lengths[: self.size],
+            "next": self.next,
+            "frames_added": self.frames_added,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.trials = [{k: v.clone() for k, v in t.items()} for t in state["trials"]]
+        """Accepts CPU tensors (checkpoints load onto the CPU), and the format of before #10 (a list of trials)."""
+        if "trials" in state:  # one dict of [n_i, *] tensors per trial
+            trials = state["trials"]
+            longest = max((t["obs"].shape[0] for t in trials), default=0)
+
+            def pad(x: Tensor) -> Tensor:
+                return F.pad(x, (0, 0) * (x.dim() - 1) + (0, longest - x.shape[0]))
+
+            storage = {f: torch.stack([pad(t[f]) for t in trials]) for f in self.FIELDS} if trials else {}
+            lengths = torch.as_tensor([t["obs"].shape[0] for t in trials], dtype=torch.long)
+        else:
+            storage, lengths = state["storage"], state["lengths"]
+        self.storage = {f: t.to(self.device, copy=True) for f, t in storage.items()}
+        self.lengths = lengths.to(self.device, copy=True)
+        self.size = self.lengths.shape[0]
         self.next, self.frames_added = int(state["next"]), int(state["frames_added"])
 
 
 class VariBADAgent:
-    """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the encoder's posterior mean."""
+    """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the encoder's posterior mean.
+
+    Everything lives on ``device``, the training generator's (docs/device.md): the networks are
+    initialised on the CPU (the same weights on every device) and moved there; so is the VAE buffer."""
 
     def __init__(self, cfg: VariBADConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg = cfg
@@ -331,20 +403,23 @@ class VariBADAgent:
         self.data_spec = NO_REPLAY
         self.generator = generator
         """Training stream (minibatches, VAE batches, ELBO subsamples and samples); acting uses ``reset``'s."""
+        self.device = generator.device
         self.encoder = RecurrentEncoder(obs_dim, act_dim, cfg)
         self.reward_decoder = RewardDecoder(obs_dim, act_dim, cfg) if cfg.decode_reward else None
         self.state_decoder = StateDecoder(obs_dim, act_dim, cfg) if cfg.decode_state else None
         self.policy = BeliefPolicy(obs_dim, act_dim, cfg)
+        for net in self._nets().values():  # initialised on the CPU above: the same weights on every device
+            net.to(self.device)
         self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps)
         self.vae_optimizer = torch.optim.Adam([*self.encoder.parameters(), *self._decoder_params()], lr=cfg.lr_vae)
-        self.obs_rms = RunningMeanStd(obs_dim)
-        self.latent_rms = RunningMeanStd(2 * cfg.latent_dim)
-        self.ret_rms = RunningMeanStd(1)
-        self.buffer = TrialBuffer(cfg.vae_buffer_trials)
+        self.obs_rms = RunningMeanStd(obs_dim, self.device)
+        self.latent_rms = RunningMeanStd(2 * cfg.latent_dim, self.device)
+        self.ret_rms = RunningMeanStd(1, self.device)
+        self.buffer = TrialBuffer(cfg.vae_buffer_trials, self.device)
         self.recorder = RawActionRecorder()
         self.num_ppo_updates = 0
         """PPO updates done (the learning-rate annealing's k; pre-collection iterations do not count)."""
-        self.reset(1, torch.Generator().manual_seed(0))
+        self.reset(1, torch.Generator(self.device).manual_seed(0))
 
     def _decoder_params(self) -> list[nn.Parameter]:
         return [p for d in (self.reward_decoder, self.state_decoder) if d is not None for p in d.parameters()]
@@ -368,20 +443,19 @@ class VariBADAgent:
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         """New tasks: the encoder state is zeroed, so every slot's belief is the learned prior q_0."""
         self._act_rng = generator
-        self.h = torch.zeros(num_envs, self.cfg.encoder_hidden)
+        self.h = torch.zeros(num_envs, self.cfg.encoder_hidden, device=self.device)
         with torch.no_grad():
             self.mu, self.logvar = self.encoder.posterior(self.h)
-        self.new_episode = torch.zeros(num_envs, 1)
-        self._pending: Tensor | None = None
+        self.new_episode = torch.zeros(num_envs, 1, device=self.device)
+        self._pending: np.ndarray | None = None
         self.recorder.reset(num_envs)
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.no_grad():
-            o, latent = self.policy_inputs(torch.as_tensor(obs, dtype=torch.float32), self.mu, self.logvar)
-            mean, log_std, _ = self.policy(o, latent)
-            u = sample_action(mean, log_std, deterministic, self._act_rng)
-        self._pending = u
-        return u.clamp(-1.0, 1.0).numpy()
+            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            mean, log_std, _ = self.policy(*self.policy_inputs(o, self.mu, self.logvar))
+            self._pending, act = host_actions(sample_action(mean, log_std, deterministic, self._act_rng))
+        return act
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
@@ -389,27 +463,23 @@ class VariBADAgent:
         """The belief update: one encoder step on (a_t, s_{t+1}, r_t) for the slots that stepped."""
         if self._pending is None:
             raise RuntimeError("observe() without a preceding act()")
-        on = torch.as_tensor(np.asarray(active, bool))
+        act_t, next_obs_t, rew_t, on = step_to_device(self.device, act, next_obs, rew, active)  # one copy
+        on = on > 0.5  # [E, 1]; torch.where, not boolean indexing, which would sync on CUDA
         with torch.no_grad():
-            x = self.encoder.inputs(
-                torch.as_tensor(act, dtype=torch.float32),
-                torch.as_tensor(next_obs, dtype=torch.float32),
-                torch.as_tensor(np.asarray(rew, np.float32).reshape(-1, 1)),
-                self.new_episode,
-            )
-            self.h = torch.where(on[:, None], self.encoder.step(x, self.h), self.h)
+            x = self.encoder.inputs(act_t, next_obs_t, rew_t, self.new_episode)
+            self.h = torch.where(on, self.encoder.step(x, self.h), self.h)
             self.mu, self.logvar = self.encoder.posterior(self.h)
-        self.new_episode[on] = 0.0
+        self.new_episode = self.new_episode.masked_fill(on, 0.0)
         self.recorder.record(self._pending, active)
         self._pending = None
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         """The trial goes on: the belief is kept whatever ``infer`` says; the next transition carries d = 1."""
-        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64))] = 1.0
+        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64), device=self.device)] = 1.0
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the belief of ``slots`` by the posterior after encoding ``context`` [n, N, *] from the prior."""
-        idx = torch.as_tensor(np.asarray(slots, np.int64))
+        idx = torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
         with torch.no_grad():
             x = self.encoder.inputs(context.act, context.next_obs, context.rew, torch.zeros_like(context.rew))
             self.h[idx] = self.encoder.unroll(x)[:, -1]
@@ -417,7 +487,7 @@ class VariBADAgent:
         self.new_episode[idx] = 1.0
 
     def belief_mean(self) -> np.ndarray:
-        return self.mu.numpy().copy()
+        return self.mu.cpu().numpy().copy()
 
     def raw_actions(self) -> list[np.ndarray]:
         return self.recorder.per_slot()
@@ -431,7 +501,7 @@ class VariBADAgent:
         elbo_index, elbo_weight = subsample(F.pad(trials.mask, (1, 0), value=1.0), cfg.subsample_elbos, self.generator)
         dec_index, dec_weight = subsample(trials.mask, cfg.subsample_decodes, self.generator)
         mu_t, logvar_t = take(mu, elbo_index), take(logvar, elbo_index)  # [n, Ke, Z]
-        m = mu_t + (0.5 * logvar_t).exp() * torch.randn(mu_t.shape, generator=self.generator)
+        m = mu_t + (0.5 * logvar_t).exp() * torch.randn(mu_t.shape, generator=self.generator, device=mu_t.device)
         ke, kd = elbo_index.shape[1], dec_index.shape[1]
 
         def grid(x: Tensor) -> Tensor:  # [n, Kd, *] -> [n, Ke, Kd, *]: every m_t decodes every target
@@ -440,8 +510,7 @@ class VariBADAgent:
         obs, act, next_obs = (grid(take(x, dec_index)) for x in (trials.obs, trials.act, trials.next_obs))
         m_grid = m.unsqueeze(2).expand(n, ke, kd, m.shape[-1])
         weight = elbo_weight.unsqueeze(2) * dec_weight.unsqueeze(1)  # [n, Ke, Kd]
-        zero = torch.zeros(())
-        reward = state = zero
+        reward = state = mu.new_zeros(())
         if self.reward_decoder is not None:
             err = (self.reward_decoder(m_grid, obs, act, next_obs) - grid(take(trials.rew, dec_index))).pow(2)
             reward = (weight * err).sum((1, 2)).mean()
@@ -452,7 +521,7 @@ class VariBADAgent:
         kl = kl_per_trial.sum() if cfg.kl_reduction == "sum" else kl_per_trial.mean()
         return ELBOTerms(reward, state, kl)
 
-    def vae_step(self) -> dict[str, float]:
+    def vae_step(self) -> dict[str, Tensor]:
         terms = self.vae_losses(self.buffer.sample(self.cfg.vae_batch_trials, self.generator))
         params = [*self.encoder.parameters(), *self._decoder_params()]
         self.vae_optimizer.zero_grad()
@@ -461,17 +530,20 @@ class VariBADAgent:
         dec = nn.utils.clip_grad_norm_(self._decoder_params(), self.cfg.vae_max_grad_norm)
         self.vae_optimizer.step()
         return {
-            "vae/loss_reward": terms.reward.item(),
-            "vae/loss_state": terms.state.item(),
-            "vae/kl": terms.kl.item(),
-            "vae/grad_norm_encoder": float(enc),
-            "vae/grad_norm_decoders": float(dec),
+            "vae/loss_reward": terms.reward.detach(),
+            "vae/loss_state": terms.state.detach(),
+            "vae/kl": terms.kl.detach(),
+            "vae/grad_norm_encoder": enc,
+            "vae/grad_norm_decoders": dec,
         }
 
     # ---- PPO ----------------------------------------------------------------------------------
-    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, float]:
-        self.buffer.add(trials)
-        stats: dict[str, float] = {"vae/buffer_trials": float(len(self.buffer))}
+    def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, Tensor | float]:
+        """PPO then VAE steps on ``trials`` (on ``device``); 0-dim tensor statistics (the buffer size, the
+        learning rate: floats), nothing read back to the host."""
+        rows = real_rows(trials.mask)  # the real steps, found once (their count is data-dependent)
+        self.buffer.add(trials, rows.numel())
+        stats: dict[str, Tensor | float] = {"vae/buffer_trials": float(len(self.buffer))}
         if self.buffer.frames_added < self.cfg.precollect_frames:
             return stats
         with torch.no_grad():  # the belief is an input: no policy gradient reaches the encoder
@@ -480,7 +552,7 @@ class VariBADAgent:
             obs, latent = self.policy_inputs(trials.obs, mu, logvar)
             mean, log_std, old_values = self.policy(obs, latent)
             old_log_prob = gaussian_log_prob(trials.raw_act, mean, log_std)
-        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo)
+        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo, rows)
 
         def evaluate(index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
             mean, log_std, values = self.policy(obs[index], latent[index])
@@ -504,17 +576,19 @@ class VariBADAgent:
         )
         vae = [self.vae_step() for _ in range(self.cfg.num_vae_updates)]
         for key in vae[0] if vae else ():
-            stats[key] = float(np.mean([v[key] for v in vae]))
-        real = trials.mask.bool()
+            total = vae[0][key].double()
+            for v in vae[1:]:  # summed in float64, in order: what np.mean of the floats gave before
+                total = total + v[key].double()
+            stats[key] = total / len(vae)
         if self.cfg.normalize_obs:  # statistics move after the update: collection and PPO saw the same ones
-            self.obs_rms.update(trials.obs[real])
+            self.obs_rms.update(trials.obs.flatten(0, 1)[rows])
         if self.cfg.normalize_latent:
-            self.latent_rms.update(torch.cat([mu, logvar], -1)[real])
-        stats["policy_std"] = float(self.policy.pi.log_std.detach().exp().mean())
-        stats["belief_logvar_mean"] = float(logvar[real].mean())
+            self.latent_rms.update(torch.cat([mu, logvar], -1).flatten(0, 1)[rows])
+        stats["policy_std"] = self.policy.pi.log_std.detach().exp().mean()
+        stats["belief_logvar_mean"] = logvar.flatten(0, 1)[rows].mean()
         return stats
 
-    def update(self, batch: TrainBatch) -> dict[str, float]:
+    def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         raise TypeError(
             "variBAD learns from whole trials: use learn(TrialBatch, ...) (harness.onpolicy.OnPolicyTrainer)"
         )
@@ -535,6 +609,7 @@ class VariBADAgent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Accepts CPU tensors (checkpoints load onto the CPU): each goes to the agent's device."""
         for k, m in self._nets().items():
             m.load_state_dict(state["nets"][k])
         self.policy_optimizer.load_state_dict(state["optimizers"]["policy"])
@@ -543,7 +618,7 @@ class VariBADAgent:
         self.latent_rms.load_state_dict(state["normalizers"]["latent"])
         self.ret_rms.load_state_dict(state["normalizers"]["ret"])
         self.buffer.load_state_dict(state["buffer"])
-        self.generator.set_state(state["generator"])
+        restore_generator(self.generator, state["generator"])
         self.num_ppo_updates = int(state.get("num_ppo_updates", 0))
 
 

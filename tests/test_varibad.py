@@ -1,24 +1,29 @@
-"""variBAD: belief semantics, the ELBO terms by hand, gradient routing (no RL gradient into the encoder), contract."""
+"""variBAD: belief semantics, the ELBO terms by hand, gradient routing (no RL gradient into the encoder), contract,
+device contract (on-device VAE buffer, no host sync in ``learn``)."""
 
 from __future__ import annotations
 
 import copy
+import io
 import math
+import time
 
 import numpy as np
 import pytest
 import torch
 
-from baselines.varibad import VariBADAgent, VariBADConfig, gaussian_kl, kl_to_previous, subsample
+from baselines.varibad import TrialBuffer, VariBADAgent, VariBADConfig, gaussian_kl, kl_to_previous, subsample
 from harness.collect import rollout
 from harness.config import resolve
 from harness.onpolicy import trials_from_rollout
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
+from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch
+from tests.test_ppo import count_host_copies, count_syncs, default_device_meta
 
 OBS, ACT = 2, 2
 TINY = {
@@ -226,16 +231,74 @@ def test_precollection_delays_every_update() -> None:
     assert all(torch.equal(before[n][k], v) for n, s in agent.state_dict()["nets"].items() for k, v in s.items())
 
 
-def test_vae_buffer_keeps_the_most_recent_trials() -> None:
-    agent = _agent(vae_buffer_trials=4)
-    for seed in range(3):
-        agent.buffer.add(_random_trials(seed=seed))
-    assert len(agent.buffer) == 4 and agent.buffer.frames_added == 3 * (6 + 4 + 6)
-    batch = agent.buffer.sample(10, torch.Generator().manual_seed(0))
-    assert batch.num_trials == 4 and batch.obs.shape[1] == 6
-    newest = _random_trials(seed=2)
-    stored = [t["rew"] for t in agent.buffer.trials]
-    assert any(torch.equal(s, newest.rew[2]) for s in stored)
+def _stored(buffer: TrialBuffer) -> list[dict[str, torch.Tensor]]:
+    """The buffer's trials in slot order, each cut to its own length."""
+    lengths = buffer.lengths[: len(buffer)].tolist()
+    return [{f: buffer.storage[f][i, :n] for f in TrialBuffer.FIELDS} for i, n in enumerate(lengths)]
+
+
+def _fifo(batches: list[TrialBatch], capacity: int) -> list[dict[str, torch.Tensor]]:
+    """The buffer of before #10, a list of trials overwritten in turn: what the device buffer must hold."""
+    trials: list[dict[str, torch.Tensor]] = []
+    slot = 0
+    for batch in batches:
+        for e, n in enumerate(batch.mask.sum(1).long().tolist()):
+            trial = {f: getattr(batch, f)[e, :n] for f in TrialBuffer.FIELDS}
+            if len(trials) < capacity:
+                trials.append(trial)
+            else:
+                trials[slot] = trial
+            slot = (slot + 1) % capacity
+    return trials
+
+
+@pytest.mark.parametrize("capacity", [4, 2, 100])
+def test_vae_buffer_keeps_the_most_recent_trials_in_fifo_slots(capacity: int) -> None:
+    buffer = TrialBuffer(capacity)
+    batches = [_random_trials(seed=seed) for seed in range(3)]  # 3 trials each; capacity 2 < one batch
+    batches.append(_random_trials(n=3, length=4, seed=3))  # shorter trials into longer rows
+    for batch in batches:
+        buffer.add(batch, int(batch.mask.sum()))
+    expected = _fifo(batches, capacity)
+    assert len(buffer) == len(expected) and buffer.frames_added == 3 * (6 + 4 + 6) + 3 * 4
+    for got, want in zip(_stored(buffer), expected, strict=True):
+        for f in TrialBuffer.FIELDS:
+            torch.testing.assert_close(got[f], want[f], rtol=0, atol=0)
+    rows = buffer.storage["obs"][: len(buffer)]
+    steps = torch.arange(rows.shape[1])
+    assert torch.all(rows[steps.expand(len(buffer), -1) >= buffer.lengths[: len(buffer), None]] == 0)
+
+
+def test_vae_batches_are_distinct_trials_padded_to_the_longest_stored() -> None:
+    buffer = TrialBuffer(4)
+    batch = _random_trials(seed=0)  # lengths 6, 4, 6
+    buffer.add(batch, 16)
+    sample = buffer.sample(10, torch.Generator().manual_seed(0))
+    assert sample.num_trials == 3 and sample.obs.shape[1] == 6
+    assert sorted(sample.mask.sum(1).tolist()) == [4.0, 6.0, 6.0]
+    order = torch.randperm(3, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(sample.rew, batch.rew[order])  # the same draws as before #10, on the device
+    two = buffer.sample(2, torch.Generator().manual_seed(1))
+    assert two.num_trials == 2 and len(set(two.rew[:, 0].tolist())) == 2
+
+
+def test_vae_buffer_round_trips_and_loads_the_list_format_of_before() -> None:
+    batches = [_random_trials(seed=seed) for seed in range(2)]
+    buffer = TrialBuffer(5)
+    for batch in batches:
+        buffer.add(batch, 16)
+    state = copy.deepcopy(buffer.state_dict())
+    clone = TrialBuffer(5)
+    clone.load_state_dict(state)
+    old = TrialBuffer(5)
+    old.load_state_dict({"trials": _fifo(batches, 5), "next": buffer.next, "frames_added": buffer.frames_added})
+    for other in (clone, old):
+        assert (len(other), other.next, other.frames_added) == (len(buffer), buffer.next, buffer.frames_added)
+        for a, b in zip(_stored(other), _stored(buffer), strict=True):
+            assert all(torch.equal(a[f], b[f]) for f in TrialBuffer.FIELDS)
+        batch = _random_trials(seed=5)
+        other.add(batch, 16)
+    assert all(torch.equal(clone.storage[f], old.storage[f]) for f in TrialBuffer.FIELDS)
 
 
 def test_contract_shapes_update_and_state_dict_round_trip() -> None:
@@ -263,3 +326,56 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
     ctx = TransitionBatch(*(torch.randn(2, 5, d) for d in (OBS, ACT, 1, OBS)), torch.zeros(2, 5, 1))
     agent.condition(np.array([0, 3]), ctx)
     assert agent.belief_mean().shape == (4, cfg.algo.latent_dim)
+
+
+@pytest.mark.parametrize("precollect_frames", [0, 10_000])
+def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
+    overrides = {"schedule.num_tasks": 4, "algo.num_vae_updates": 2, "algo.precollect_frames": precollect_frames}
+    cfg, suite, agent, trainer = _trainer(**overrides)
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    with count_syncs() as calls:
+        stats = agent.learn(trials, 2, 2)
+    assert calls == []
+    floats = {"vae/buffer_trials"} if precollect_frames else {"vae/buffer_trials", "lr"}
+    assert {k for k, v in stats.items() if isinstance(v, float)} == floats
+    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
+    assert agent.buffer.storage["obs"].device == agent.device
+
+
+@pytest.mark.parametrize("env", ["point-robot", "door-close"])
+def test_every_tensor_of_a_training_iteration_names_its_device(env: str) -> None:
+    cfg, suite, agent, trainer = _trainer(env=env, **{"schedule.eval_every": 1})
+    try:
+        with default_device_meta():
+            log = trainer.run_iteration(time.perf_counter)  # collection, learn (PPO + VAE) and a meta-test
+    finally:
+        trainer.close()
+    assert log.evals and np.isfinite(log.metrics["train/vae/loss_reward"])
+
+
+def test_acting_makes_one_host_to_device_copy_per_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    agent = _agent()
+    agent.reset(3, torch.Generator().manual_seed(1))
+    obs = np.ones((3, OBS), np.float32)
+    with count_host_copies(monkeypatch) as copies:
+        act = agent.act(obs, deterministic=False)
+        agent.observe(obs, act, np.ones(3, np.float32), obs, np.array([True, False, True]))
+    assert copies == ["act", "step_to_device"]
+
+
+def test_a_checkpointed_agent_loaded_from_cpu_tensors_learns_identically() -> None:
+    cfg, suite, agent, trainer = _trainer()
+    trainer.run_iteration(lambda: 0.0)  # weights, optimisers, normalisers, VAE buffer and generator all moved
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    _, _, clone, other = _trainer()
+    other.close()
+    clone.load_state_dict(torch.load(buffer, map_location="cpu", weights_only=True))
+    assert fetch_means(clone.learn(trials, 2, 1), 1) == fetch_means(agent.learn(trials, 2, 1), 1)
+    for name, net in agent._nets().items():
+        theirs = clone._nets()[name].state_dict()
+        assert all(torch.equal(v, theirs[k]) for k, v in net.state_dict().items()), name

@@ -10,8 +10,9 @@
 
 Each study runs its grid (`harness.executors.run_grid`: FINISHED cells are reused, interrupted
 ones resume, a failing cell fails alone), renders what finished into ``reports/out/<study>/``
-and logs those files to one "report" run of the study's experiment (tag ``kind=report``; it
-carries no method/env/seed tags, so ``reports`` skips it).
+and logs those files to one "report" run in the sibling experiment ``<experiment>-reports``
+(tag ``kind=report``; no method/env/seed tags, so ``reports`` skips it; not in the study's own
+experiment, whose charts grouped by method would show it as "Unassigned").
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from harness.executors import (
 from harness.grid import DEFAULT_VARIANT, Cell, expand
 from harness.registry import method_names
 from harness.suites import ML1_ENVS, MUJOCO_ENVS
-from harness.tracking import default_tracking_uri
+from harness.tracking import default_tracking_uri, report_experiment_name
 
 STUDY_NAMES = ("paper_table", "ablation", "tsne")
 SUITES = {"ml1": ML1_ENVS, "mujoco": MUJOCO_ENVS}
@@ -281,7 +282,8 @@ def _report_key(plan: Plan, opts: StudyOptions) -> str:
 def log_report(
     uri: str, plan: Plan, opts: StudyOptions, results: list[CellResult], files: Mapping[str, Path], wall_s: float
 ) -> str:
-    """Log ``files`` to the study's report run: the same run for the same study selection, so
+    """Log ``files`` to the study's report run, in experiment ``<plan.experiment>-reports``
+    (`harness.tracking.open_report_experiment`): the same run for the same study selection, so
     rerunning a finished study adds no run. Tags describe the study; no benchmark tags.
 
     The first render creates the run (tag ``kind=report``) with the ``study.*`` tags of that
@@ -293,10 +295,10 @@ def log_report(
     import datetime
 
     from mlflow.entities import RunTag
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(uri)
-    experiment_id = client.get_experiment_by_name(plan.experiment).experiment_id  # run_grid created it
+    from harness.tracking import create_run, open_report_experiment
+
+    client, experiment_id = open_report_experiment(uri, plan.experiment)
     key = _report_key(plan, opts)
     found = client.search_runs([experiment_id], f"tags.kind = 'report' and tags.report_key = '{key}'", max_results=1)
     counts = {s: sum(r.status == s for r in results) for s in ("finished", "resumed-finished", "reused", "failed")}
@@ -305,9 +307,7 @@ def log_report(
         run_id = found[0].info.run_id
         number = int(found[0].data.tags.get("render.count", "1")) + 1
     else:
-        run_id = client.create_run(
-            experiment_id, run_name=f"report-{plan.study}", tags={"kind": "report", "report_key": key}
-        ).info.run_id
+        run_id = create_run(client, experiment_id, f"report-{plan.study}", {"kind": "report", "report_key": key})
         number = 1
         tags = {
             "study": plan.study,
@@ -498,7 +498,7 @@ def format_summary(result: StudyResult) -> str:
     lines += [f"  render error: {e}" for e in result.render_errors]
     if result.files:
         lines.append(f"  files in {plan.out_dir}: {' '.join(sorted(result.files))}")
-    lines.append(f"  report run {result.report_run_id} (tag kind=report)")
+    lines.append(f"  report run {result.report_run_id} in experiment {report_experiment_name(plan.experiment)}")
     if "table1.md" in result.files:
         lines += ["", result.files["table1.md"].read_text(encoding="utf-8").rstrip()]
     for name in sorted(result.files):

@@ -156,8 +156,8 @@ def provenance_tags() -> dict[str, str]:
 
 def create_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str]) -> str:
     """A new run of ``experiment_id`` named ``name``, carrying `provenance_tags` and then ``tags``
-    (which win on a clash); its id. Harness runs and tuning studies and trials are created here,
-    so none lacks MLflow's Source or Created by (issue #15)."""
+    (which win on a clash); its id. Harness runs, tuning studies and trials and study report runs
+    are created here, so none lacks MLflow's Source or Created by (issue #15)."""
     return str(client.create_run(experiment_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id)
 
 

@@ -1,5 +1,6 @@
-"""The study's report run: tagged ``kind=report``, never read as a benchmark run, and a
-re-render keeps its first render's tags, status and duration while adding a render record."""
+"""The study's report run: tagged ``kind=report``, in the sibling experiment ``<experiment>-reports``
+(out of the study's charts grouped by method), never read as a benchmark run, and a re-render keeps
+its first render's tags, status and duration while adding a render record."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from types import SimpleNamespace
 from mlflow import MlflowClient
 
 from harness.study import StudyOptions, log_report, make_plan
+from harness.tracking import user_name
 from reports.collect import load_runs
 
 
@@ -26,6 +28,10 @@ def test_rerendering_keeps_the_report_runs_tags_and_duration_and_adds_a_render_r
     first = log_report(mlflow_uri, plan, opts, finished, {"table1.md": table}, 12.0)
     before = client.get_run(first)
     assert before.data.tags["kind"] == "report" and before.info.status == "FINISHED"
+    report_experiment = client.get_experiment(before.info.experiment_id)
+    assert report_experiment.name == f"{plan.experiment}-reports"  # MLflow groups every run of an experiment
+    assert client.search_runs([client.get_experiment_by_name(plan.experiment).experiment_id]) == []
+    assert before.data.tags["mlflow.source.name"] and before.data.tags["mlflow.user"] == user_name()
 
     table.write_text("| second render |", encoding="utf-8")
     reused = [SimpleNamespace(status="reused")] * 2  # rerunning a finished study reuses every cell

@@ -54,8 +54,10 @@ def _stop_at_second_iteration(log) -> None:  # noqa: ANN001 - IterationLog
 
 
 def _all_runs(uri: str) -> set[str]:
+    """The study experiment's runs and its report runs'."""
     client = MlflowClient(uri)
-    return {r.info.run_id for r in client.search_runs([client.get_experiment_by_name(EXPERIMENT).experiment_id])}
+    found = [client.get_experiment_by_name(name) for name in (EXPERIMENT, f"{EXPERIMENT}-reports")]
+    return {r.info.run_id for r in client.search_runs([e.experiment_id for e in found if e is not None])}
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +160,8 @@ def test_report_run_holds_the_files_and_is_skipped_by_reports(scenario: Scenario
     client = MlflowClient(scenario.uri)
     report = client.get_run(scenario.first.report_run_id)
     assert report.data.tags["kind"] == "report" and report.data.tags["study"] == "paper_table"
+    assert client.get_experiment(report.info.experiment_id).name == f"{EXPERIMENT}-reports"
+    assert report.data.tags["mlflow.source.name"] and report.data.tags["mlflow.user"]  # Source, Created by
     assert {"table1.md", "curves_toy.png", "failed_cells.txt"} <= {
         a.path for a in client.list_artifacts(report.info.run_id)
     }

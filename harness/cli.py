@@ -269,6 +269,7 @@ def _add_tune_parser(sub: Any, texts: dict[str, str]) -> None:
         "--export-best", default=None, metavar="NAME", help="write the best parameters as preset NAME (default: none)"
     )
     t.add_argument("--presets-dir", type=Path, default=None, help="where --export-best writes (default: ./presets)")
+    _add_device(t, "every trial's runs")
     _add_progress(t, "a progress bar per run")
 
 
@@ -404,6 +405,7 @@ def _tune(args: argparse.Namespace) -> int:
         args.variant,
         parse_space(args.space),
         _parse_set(args.set),
+        args.precision,
     )
     opts = StudyOptions(
         trials=args.trials,
@@ -420,6 +422,7 @@ def _tune(args: argparse.Namespace) -> int:
         export_best=args.export_best,
         presets_dir=args.presets_dir,
         progress=_progress(args),
+        device=args.device,
     )
     res = tune(spec, opts)
     states = ", ".join(f"{n.lower()} {c}" for n, c in res.states.items()) or "no trials"

@@ -59,6 +59,7 @@ from harness.tuning.storage import (
     storage_label,
 )
 from harness.tuning.tracking import open_experiment, parent_run
+from metacard.core.device import resolve_device
 
 __all__ = [
     "HEARTBEAT_GRACE_S",
@@ -144,6 +145,7 @@ def _worker_entry(share: _Share) -> None:
 
 def tune(spec: TuneSpec, opts: StudyOptions) -> TuneResult:
     """Run ``opts.trials`` more trials of the study over ``opts.workers`` processes, then summarise."""
+    resolve_device(opts.device)  # an unavailable device is refused before any study or run exists
     evals = validate(spec)
     spec, notes = drop_inert(spec)  # before the study exists: its stored signature lists what is searched
     for note in notes:

@@ -160,15 +160,26 @@ def test_devices_resolve_and_unavailable_ones_are_refused() -> None:
             resolve_device("cuda:1")
 
 
+COMMANDS = {
+    "run": ["run", "--method", "pearl", "--env", "point-robot"],
+    "study": ["study", "ablation", "--envs", "point-robot", "--seeds", "0"],
+    "tune": ["tune", "--env", "point-robot", "--trials", "1"],
+}
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
-def test_cli_refuses_cuda_without_cuda_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("command", COMMANDS)
+def test_cli_refuses_cuda_without_cuda_in_one_line(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # tune's default Optuna storage would land in the cwd
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    args = ["run", "--method", "pearl", "--env", "point-robot", "--device", "cuda", "--tracking-uri", uri]
-    assert main([*args, "--checkpoint-dir", str(tmp_path / "ck"), "--no-progress"]) == 2
+    extra = ["--checkpoint-dir", str(tmp_path / "ck")] if command != "tune" else []
+    assert main([*COMMANDS[command], "--device", "cuda", "--tracking-uri", uri, *extra, "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("harness: error: device 'cuda' requested but this machine has no CUDA device")
     assert len(err.splitlines()) == 1
-    assert not (tmp_path / "mlflow.db").exists()  # refused before the store was created
+    assert list(tmp_path.iterdir()) == []  # refused before any store, study or checkpoint was created
 
 
 def test_device_is_not_in_the_config_hash_but_precision_is() -> None:
@@ -226,3 +237,14 @@ def test_a_run_records_its_device_and_resumes_on_another_device_name(mlflow_uri:
     info = MlflowClient(mlflow_uri).get_run(out.run_id).data
     assert info.params["device"] == "cpu" and info.tags["device"] == str(resolve_device("auto"))
     assert info.tags["tf32"] == "false"
+
+
+def test_a_bf16_tuning_study_resolves_bf16_runs_under_its_own_name_and_signature() -> None:
+    from harness.tuning.space import TuneSpec
+
+    fp32, bf16 = TuneSpec("metacard", ("point-robot",)), TuneSpec("metacard", ("point-robot",), precision="bf16")
+    assert (
+        bf16.config("point-robot", 0, {}).precision == "bf16" and fp32.config("point-robot", 0, {}).precision == "fp32"
+    )
+    assert bf16.default_study_name() == fp32.default_study_name() + "-bf16"
+    assert "precision" not in fp32.signature() and bf16.signature()["precision"] == "bf16"

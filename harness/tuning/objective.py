@@ -17,7 +17,6 @@ import optuna
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from harness.config import resolve
 from harness.tuning.options import StudyOptions
 from harness.tuning.space import Fixed, TuneSpec
 from harness.tuning.storage import requeue
@@ -60,7 +59,6 @@ class Objective:
         from harness.run import RunOptions, run
 
         params = {n: trial.suggest_float(n, r.low, r.high, log=r.log) for n, r in self.spec.searched.items()}
-        overrides = self.spec.run_overrides(params)
         common = {"optuna_study_name": trial.study.study_name, "optuna_trial_number": str(trial.number)}
         roles = {"mlflow.parentRunId": self.parent_id, "tune_role": "trial", "kind": "trial", "optuna_state": "RUNNING"}
         trial_run = create_run(self.client, self.experiment_id, f"trial-{trial.number}", {**roles, **common})
@@ -78,7 +76,7 @@ class Objective:
             with tempfile.TemporaryDirectory(prefix=f"tune-trial{trial.number}-") as ckpt:
                 for env in self.spec.envs:
                     for seed in self.spec.seeds:
-                        cfg = resolve(self.spec.method, env, seed, self.spec.budget, self.spec.variant, overrides, 1)
+                        cfg = self.spec.config(env, seed, params)
                         run_opts = RunOptions(
                             self.uri,
                             self.opts.experiment,
@@ -88,6 +86,7 @@ class Objective:
                             # kind=trial: same benchmark tags as a study run, so reports must tell them apart
                             tags={"mlflow.parentRunId": trial_run, "tune_role": "run", "kind": "trial", **common},
                             on_iteration=report,
+                            device=self.opts.device,
                         )
                         out = run(cfg, run_opts)
                         if self.spec.metric not in out.metrics:

@@ -32,6 +32,8 @@ class StudyOptions:
     export_best: str | None = None
     presets_dir: Path | None = None
     progress: bool = False
+    device: str = "cpu"
+    """Where every trial's runs train (docs/device.md); not part of their config hashes."""
 
     def __post_init__(self) -> None:
         if self.trials < 0:

@@ -140,6 +140,8 @@ class TuneSpec:
     space: Space = field(default_factory=default_space)
     overrides: Mapping[str, Any] = field(default_factory=dict)
     """Fixed dotted overrides (``--set``) applied to every run, before the trial's parameters."""
+    precision: str = "fp32"
+    """Of every run (docs/device.md); part of the runs' config hashes."""
 
     @property
     def kind(self) -> str:
@@ -161,6 +163,12 @@ class TuneSpec:
     def run_overrides(self, params: Mapping[str, float]) -> dict[str, Any]:
         return {**self.overrides, **self.param_overrides(params)}
 
+    def config(self, env: str, seed: int, params: Mapping[str, float]) -> Any:
+        """The `RunConfig` of one run of a trial with ``params``."""
+        return resolve(
+            self.method, env, seed, self.budget, self.variant, self.run_overrides(params), precision=self.precision
+        )
+
     def signature(self) -> dict[str, Any]:
         """What must not change between the commands working on one study."""
         return {
@@ -172,11 +180,14 @@ class TuneSpec:
             "space": {n: r.describe() for n, r in sorted(self.space.items())},
             "set": {k: str(v) for k, v in sorted(self.overrides.items())},
             "metric": self.metric,
+            # fp32 studies keep the signature they had before precision existed
+            **({"precision": self.precision} if self.precision != "fp32" else {}),
         }
 
     def default_study_name(self) -> str:
         variant = "" if self.variant == "default" else f"-{self.variant}"
-        return f"{self.method}{variant}-{'+'.join(self.envs)}-{self.budget}"
+        precision = "" if self.precision == "fp32" else f"-{self.precision}"
+        return f"{self.method}{variant}-{'+'.join(self.envs)}-{self.budget}{precision}"
 
 
 # ---------------------------------------------------------------- validation
@@ -213,14 +224,7 @@ def validate(spec: TuneSpec) -> int:
     for name, r in spec.searched.items():
         for end, value in (("low", r.low), ("high", r.high)):
             try:
-                resolve(
-                    spec.method,
-                    spec.envs[0],
-                    spec.seeds[0],
-                    spec.budget,
-                    spec.variant,
-                    spec.run_overrides(mid | {name: value}),
-                )
+                spec.config(spec.envs[0], spec.seeds[0], mid | {name: value})
             except ValueError as e:
                 raise ValueError(f"--space {name}: {end} end {value:g} is refused by the config: {e}") from None
     return evals
@@ -250,7 +254,7 @@ def drop_inert(spec: TuneSpec) -> tuple[TuneSpec, list[str]]:
 
 def _resolve_explained(spec: TuneSpec, env: str, seed: int, params: Mapping[str, float]) -> Any:
     try:
-        return resolve(spec.method, env, seed, spec.budget, spec.variant, spec.run_overrides(params))
+        return spec.config(env, seed, params)
     except ValueError as e:
         for name in spec.space:
             key = SEARCH_PARAMS[name].config_key

@@ -166,8 +166,7 @@ class CCMAgent(PEARLAgent):
             with torch.no_grad():
                 obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
                 x = torch.cat([obs_t, self.exploration_z()], dim=-1)
-                pi = self.explorer.policy(x, deterministic=deterministic, generator=self._act_rng)
-                a_exp = pi.action.cpu().numpy()
+                a_exp = self.explorer.policy.act(x, deterministic, self._act_rng).cpu().numpy()
             action = np.where(explore[:, None], a_exp, action)
         return action
 

@@ -61,7 +61,7 @@ def rollout(
     if (min_steps is None) == (num_episodes is None):
         raise ValueError("give exactly one of min_steps and num_episodes")
     e = num_slots
-    rows: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(e)]
+    steps_taken: list[tuple[np.ndarray, ...]] = []  # per env step, all slots: (obs, act, rew, next_obs, term, active)
     episodes: list[list[Episode]] = [[] for _ in range(e)]
     active = np.ones(e, bool)
     steps = np.zeros(e, np.int64)
@@ -76,8 +76,8 @@ def rollout(
         nxt, rew, term = out.next_obs[:e], out.rew[:e], out.terminated[:e]
         agent.observe(obs, act, rew, nxt, active)
         done = active & (term | out.truncated[:e])
+        steps_taken.append((obs, act, rew, nxt, term, active.copy()))  # fresh arrays every step: no copies
         for s in np.flatnonzero(active):
-            rows[s].append((obs[s], act[s], rew[s : s + 1], nxt[s], term[s : s + 1].astype(np.float32)))
             for name, value in out.diagnostics[s].items():
                 ep_diag[s].setdefault(name, []).append(value)
         steps += active
@@ -100,7 +100,9 @@ def rollout(
         if restart and between_episodes is not None:
             slots = np.asarray(restart)
             between_episodes(slots, np.asarray([len(episodes[s]) for s in slots]))
-    transitions = [
-        {k: np.stack([r[i] for r in slot_rows]).astype(np.float32) for i, k in enumerate(FIELDS)} for slot_rows in rows
-    ]
+    # [steps, E, *] per field, then each slot's active steps in order: one stack per field, not one row per step
+    stacked = [np.stack(column) for column in zip(*steps_taken, strict=True)]
+    was_active = stacked.pop()
+    shaped = [f.reshape(*f.shape[:2], -1).astype(np.float32) for f in stacked]  # rew, term [steps, E] -> [steps, E, 1]
+    transitions = [{k: f[was_active[:, s], s] for k, f in zip(FIELDS, shaped, strict=True)} for s in range(e)]
     return Rollout(transitions, episodes)

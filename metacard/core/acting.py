@@ -66,9 +66,9 @@ class SetEncoderAgent:
         self.z = self.encoder.prior(num_envs).sample(generator)  # [E, Z]
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        with torch.no_grad():
+        with torch.inference_mode():
             x = torch.cat([torch.as_tensor(obs, dtype=torch.float32, device=self.device), self.z], dim=-1)
-            return self.policy(x, deterministic=deterministic, generator=self._act_rng).action.cpu().numpy()
+            return self.policy.act(x, deterministic=deterministic, generator=self._act_rng).cpu().numpy()
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray

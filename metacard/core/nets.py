@@ -97,15 +97,29 @@ class TanhGaussianPolicy(nn.Module):
         self.log_std_head = nn.Linear(hidden[-1], act_dim)
         _init_last(self.log_std_head, 1e-3)
 
-    def forward(self, x: Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> PolicyOutput:
+    def _pre_tanh(
+        self, x: Tensor, deterministic: bool, generator: torch.Generator | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(u, mean, log_std, std): the pre-tanh sample, or the mean when ``deterministic``."""
         h = self.net.trunk(x)
         mean = self.net.last(h)
         log_std = self.log_std_head(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
         std = log_std.exp()
         if deterministic:
-            u = mean
-        else:
-            u = mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+            return mean, mean, log_std, std
+        return (
+            mean + std * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device),
+            mean,
+            log_std,
+            std,
+        )
+
+    def act(self, x: Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> Tensor:
+        """The action alone, with the same draw as ``forward`` (acting needs no log-probability)."""
+        return torch.tanh(self._pre_tanh(x, deterministic, generator)[0])
+
+    def forward(self, x: Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> PolicyOutput:
+        u, mean, log_std, std = self._pre_tanh(x, deterministic, generator)
         normal_log_prob = -0.5 * ((u - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)
         # log(1 - tanh(u)^2), written stably as 2 (log 2 - u - softplus(-2u))
         squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))

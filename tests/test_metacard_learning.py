@@ -10,9 +10,11 @@ from tests.learning import adapted_vs_prior
 
 @pytest.mark.learning
 def test_metacard_adapted_return_beats_prior_only_return_on_point_robot() -> None:
-    # reward-only family, so φ(s, a, s') without z; 40 iterations x 150 gradient steps (~110 CPU s).
-    # measured at seed 0: adapted ≈ -10.4, prior-only ≈ -18.2 (returns of 20-step episodes)
-    res = adapted_vs_prior("metacard", "point-robot", {"schedule.num_train_steps_per_itr": 150})
+    # reward-only family, so φ(s, a, s') without z; 40 iterations x 250 gradient steps (~200 CPU s).
+    # measured (returns of 20-step episodes), adapted vs prior-only: seed 0 -11.0 vs -18.5; seeds 1, 2 gaps
+    # 2.3 and 5.0. At 150 steps per iteration the gaps were 1.8 / 0.9 / 3.2 once replay sampling moved to
+    # torch generators (#10): too close to call at any seed, so the test takes the toy budget's 250.
+    res = adapted_vs_prior("metacard", "point-robot")
     assert res.adapted_return > res.prior_return + 3.0, res
 
 

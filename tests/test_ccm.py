@@ -24,6 +24,7 @@ from metacard.core.device import autocast
 from metacard.core.encoders import context_features
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
+from tests.device_checks import default_device_meta
 from tests.test_pearl import (
     _batch,
     assert_bf16_update_close_to_fp32,
@@ -339,16 +340,13 @@ def test_acting_creates_every_tensor_on_the_agents_device() -> None:
     agent = _agent({"algo.explore_episodes": 1})
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(2, 2)).astype(np.float32)
-    torch.set_default_device("meta")
-    try:
+    with default_device_meta():
         agent.reset(2, torch.Generator().manual_seed(1))
         for _ in range(2):
             act = agent.act(obs, False)
             agent.observe(obs, act, np.ones(2, np.float32), obs + 0.1, np.array([True, False]))
         agent.end_episode(np.array([0]), infer=True)
         act = agent.act(obs, False)  # slot 0 exploits, slot 1 still explores
-    finally:
-        torch.set_default_device(None)
     assert isinstance(act, np.ndarray) and act.shape == (2, 2) and np.isfinite(act).all()
     assert agent.exploration_z().device == agent.device
 

@@ -9,10 +9,7 @@ called from the project's own code.
 
 from __future__ import annotations
 
-import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +23,8 @@ from harness.suites import make_suite
 from harness.trainer import make_trainer
 from metacard.core.device import add_stats, autocast, fetch_means, resolve_device, restore_generator
 from metacard.core.seeding import seed_torch_init, torch_stream
+from tests.device_checks import default_device_meta, host_reads
 
-ROOT = Path(__file__).resolve().parents[1]
-PROJECT = tuple(str(ROOT / d) for d in ("metacard", "baselines", "harness"))
-SYNCS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
 METHODS = method_names()
 
 
@@ -43,44 +38,11 @@ def _trainer(method: str, env: str = "point-robot", **overrides):
     return make_trainer(cfg, suite, agent)
 
 
-@contextmanager
-def _default_device_meta() -> Iterator[None]:
-    torch.set_default_device("meta")
-    try:
-        yield
-    finally:
-        torch.set_default_device(None)
-
-
-@contextmanager
-def _count_syncs() -> Iterator[list[str]]:
-    """Calls of value-reading Tensor methods made from project code, as ``file:line method``."""
-    calls: list[str] = []
-    originals = {name: getattr(torch.Tensor, name) for name in SYNCS}
-
-    def wrap(name: str, original):
-        def counted(self, *args, **kwargs):
-            caller = sys._getframe(1)
-            if caller.f_code.co_filename.startswith(PROJECT):
-                calls.append(f"{Path(caller.f_code.co_filename).name}:{caller.f_lineno} {name}")
-            return original(self, *args, **kwargs)
-
-        return counted
-
-    for name, original in originals.items():
-        setattr(torch.Tensor, name, wrap(name, original))
-    try:
-        yield calls
-    finally:
-        for name, original in originals.items():
-            setattr(torch.Tensor, name, original)
-
-
 @pytest.mark.parametrize("method", METHODS)
 def test_every_tensor_of_a_training_iteration_names_its_device(method: str) -> None:
     trainer = _trainer(method)
     try:
-        with _default_device_meta():
+        with default_device_meta():
             log = trainer.run_iteration(time.perf_counter)  # collection, updates and a meta-test
     finally:
         trainer.close()
@@ -92,7 +54,7 @@ def test_every_tensor_of_a_training_iteration_names_its_device(method: str) -> N
 def test_an_ml1_iteration_names_its_device_too() -> None:
     trainer = _trainer("metacard", "door-close")
     try:
-        with _default_device_meta():
+        with default_device_meta():
             log = trainer.run_iteration(time.perf_counter)
     finally:
         trainer.close()
@@ -107,24 +69,17 @@ def test_an_update_reads_nothing_back_to_the_host(method: str) -> None:
         agent = trainer.agent
         if get_method(method).family == "off-policy":
             batch = trainer.sample_batch()
-            with _count_syncs() as calls:
+            with host_reads() as calls:
                 stats = agent.update(batch)
         else:
             trials, _ = trainer.collect(trainer.sample_tasks())
-            with _count_syncs() as calls:
+            with host_reads() as calls:
                 stats = agent.learn(trials, trainer.cfg.schedule.num_epochs, trainer.cfg.schedule.num_minibatches)
     finally:
         trainer.close()
     assert calls == []
     assert stats and all(isinstance(v, (torch.Tensor, float)) for v in stats.values())
     assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
-
-
-def test_the_counter_sees_a_sync_from_project_code() -> None:
-    # the sync counter itself must be able to fail: a loop helper that reads a value back is caught
-    with _count_syncs() as calls:
-        fetch_means({"x": torch.ones(())}, 1)
-    assert len(calls) == 2 and calls[0].startswith("device.py") and {c.split()[-1] for c in calls} == {"cpu", "tolist"}
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -22,7 +22,7 @@ from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
 from metacard.core.seeding import seed_torch_init, torch_stream
-from tests.test_ppo import count_syncs
+from tests.device_checks import host_reads
 
 METHODS = ("rl2", "varibad")
 
@@ -149,7 +149,7 @@ def test_harness_run_tracks_an_on_policy_run_like_any_other(method: str, mlflow_
 def test_the_loop_streams_live_on_the_agents_device_and_metrics_come_back_in_one_fetch(method: str) -> None:
     trainer = _build(method)
     assert {trainer.generators[n].device for n in TORCH_STREAMS} == {trainer.agent.device}
-    with count_syncs() as calls:
+    with host_reads() as calls:
         log = trainer.run_iteration(time.perf_counter)
     trainer.close()
     learn_fetches = [c for c in calls if c.startswith("device.py")]

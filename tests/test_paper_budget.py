@@ -208,7 +208,7 @@ def test_ccm_infonce_trains_w_after_pretraining_only_when_always(mode: str, w_mo
     agent.update(_train_batch(agent, seed=0))  # pre-training: InfoNCE steps W in both modes
     w, enc = agent.score.weight.detach().clone(), [p.detach().clone() for p in agent.encoder.parameters()]
     stats = agent.update(_train_batch(agent, seed=1))
-    assert stats["phase/pretrain"] == 0.0 and np.isfinite(stats["loss/contrastive"])
+    assert stats["phase/pretrain"] == 0.0 and np.isfinite(float(stats["loss/contrastive"]))
     assert (not torch.equal(w, agent.score.weight)) == w_moves
     assert any(not torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))  # the Q loss still trains it
 

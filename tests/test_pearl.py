@@ -3,10 +3,7 @@ device contract of its update (docs/device.md), with checks that SFC, CCM and th
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from pathlib import Path
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -19,6 +16,7 @@ from metacard.core.acting import SetEncoderAgent
 from metacard.core.device import autocast
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch, TransitionBatch
+from tests.device_checks import default_device_meta, host_reads
 
 
 def _batch(t: int, n: int, obs_dim: int, act_dim: int, seed: int = 0) -> TransitionBatch:
@@ -124,36 +122,6 @@ def test_learned_temperature_trains_only_log_alpha_and_scales_the_entropy_terms(
 
 # ---- the device contract (docs/device.md), shared with SFC, CCM and the reference rows -----------
 
-PROJECT = tuple(str(Path(__file__).resolve().parents[1] / d) for d in ("metacard", "baselines", "harness"))
-HOST_READS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
-
-
-@contextmanager
-def host_reads() -> Iterator[list[str]]:
-    """Calls of Tensor methods that read a value back to the host, made from project code (``file:line name``)."""
-    calls: list[str] = []
-    own = {name: torch.Tensor.__dict__.get(name) for name in HOST_READS}  # None: inherited from TensorBase
-
-    def counted(name: str, original: Callable) -> Callable:
-        def read(self, *args, **kwargs):
-            caller = sys._getframe(1).f_code.co_filename
-            if caller.startswith(PROJECT):
-                calls.append(f"{Path(caller).name}:{sys._getframe(1).f_lineno} {name}")
-            return original(self, *args, **kwargs)
-
-        return read
-
-    for name in HOST_READS:
-        setattr(torch.Tensor, name, counted(name, getattr(torch.Tensor, name)))
-    try:
-        yield calls
-    finally:
-        for name, original in own.items():
-            if original is None:
-                delattr(torch.Tensor, name)
-            else:
-                setattr(torch.Tensor, name, original)
-
 
 def assert_update_reads_nothing_back(agent, batch: TrainBatch) -> dict:
     """One update makes no host read and returns 0-dim tensors without gradient (or config floats)."""
@@ -168,11 +136,8 @@ def assert_update_reads_nothing_back(agent, batch: TrainBatch) -> dict:
 def assert_update_names_every_device(agent, batch: TrainBatch) -> None:
     """With torch's default device set to meta, a tensor made without ``device=`` is a meta tensor
     and fails against the agent's CPU tensors."""
-    torch.set_default_device("meta")
-    try:
+    with default_device_meta():
         stats = agent.update(batch)
-    finally:
-        torch.set_default_device(None)
     assert all(not isinstance(v, torch.Tensor) or v.device == agent.device for v in stats.values())
     assert np.isfinite([float(v) for v in stats.values()]).all()
 

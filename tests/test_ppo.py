@@ -4,10 +4,6 @@ and the device contract's pieces (no host sync in an update, one host→device c
 from __future__ import annotations
 
 import math
-import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,64 +26,7 @@ from baselines.ppo import (
     step_to_device,
     trial_last_step,
 )
-
-PROJECT = tuple(str(Path(__file__).resolve().parents[1] / d) for d in ("metacard", "baselines", "harness"))
-SYNCS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
-
-
-def _from_project() -> bool:
-    return sys._getframe(2).f_code.co_filename.startswith(PROJECT)
-
-
-@contextmanager
-def count_syncs() -> Iterator[list[str]]:
-    """Calls of value-reading Tensor methods made from the project's code, as ``file:line method``."""
-    calls: list[str] = []
-    originals = {name: getattr(torch.Tensor, name) for name in SYNCS}
-
-    def wrap(name: str, original):
-        def counted(self, *args, **kwargs):
-            if _from_project():
-                caller = sys._getframe(1)
-                calls.append(f"{Path(caller.f_code.co_filename).name}:{caller.f_lineno} {name}")
-            return original(self, *args, **kwargs)
-
-        return counted
-
-    for name, original in originals.items():
-        setattr(torch.Tensor, name, wrap(name, original))
-    try:
-        yield calls
-    finally:
-        for name, original in originals.items():
-            setattr(torch.Tensor, name, original)
-
-
-@contextmanager
-def count_host_copies(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[str]]:
-    """``torch.as_tensor`` calls on numpy data made from the project's code (each a host→device copy off the CPU)."""
-    calls: list[str] = []
-    original = torch.as_tensor
-
-    def counted(data, *args, **kwargs):
-        if isinstance(data, np.ndarray) and _from_project():
-            calls.append(sys._getframe(1).f_code.co_name)
-        return original(data, *args, **kwargs)
-
-    with monkeypatch.context() as m:
-        m.setattr(torch, "as_tensor", counted)
-        yield calls
-
-
-@contextmanager
-def default_device_meta() -> Iterator[None]:
-    """A tensor made without ``device=`` becomes a meta tensor, which fails once mixed with the run's CPU ones."""
-    torch.set_default_device("meta")
-    try:
-        yield
-    finally:
-        torch.set_default_device(None)
-
+from tests.device_checks import count_host_copies, host_reads
 
 GAMMA, LAM = 0.9, 0.8
 REWARDS = torch.tensor([[1.0, 2.0, 3.0]])
@@ -299,7 +238,7 @@ def _update_problem():
 def test_ppo_update_reads_nothing_back_and_returns_0_dim_tensors() -> None:
     mean, evaluate, data = _update_problem()
     opt = torch.optim.Adam([mean], lr=0.05)
-    with count_syncs() as calls:
+    with host_reads() as calls:
         stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, torch.Generator().manual_seed(0))
     assert calls == []
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for v in stats.values())
@@ -309,7 +248,7 @@ def test_ppo_update_reads_nothing_back_and_returns_0_dim_tensors() -> None:
 def test_the_sync_counter_counts_reads_from_project_code_only() -> None:
     from metacard.core.device import fetch_means
 
-    with count_syncs() as calls:
+    with host_reads() as calls:
         torch.ones(()).item()  # from this test file: not counted
         fetch_means({"x": torch.ones(())}, 1)  # the loop's one fetch: counted
     assert [c.split()[-1] for c in calls] == ["cpu", "tolist"]

@@ -20,7 +20,7 @@ from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
-from tests.test_ppo import count_host_copies, count_syncs, default_device_meta
+from tests.device_checks import count_host_copies, default_device_meta, host_reads
 
 OBS, ACT = 2, 2
 
@@ -190,7 +190,7 @@ def test_learn_reads_nothing_back_to_the_host() -> None:
     cfg, suite, agent, trainer = _trainer(**{"schedule.num_tasks": 4})
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
-    with count_syncs() as calls:
+    with host_reads() as calls:
         stats = agent.learn(trials, 2, 2)  # several minibatch steps: the statistics are summed on the device
     assert calls == []
     assert {k for k, v in stats.items() if isinstance(v, float)} == {"lr"}

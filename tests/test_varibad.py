@@ -23,7 +23,7 @@ from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch
-from tests.test_ppo import count_host_copies, count_syncs, default_device_meta
+from tests.device_checks import count_host_copies, default_device_meta, host_reads
 
 OBS, ACT = 2, 2
 TINY = {
@@ -334,7 +334,7 @@ def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
     cfg, suite, agent, trainer = _trainer(**overrides)
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
-    with count_syncs() as calls:
+    with host_reads() as calls:
         stats = agent.learn(trials, 2, 2)
     assert calls == []
     floats = {"vae/buffer_trials"} if precollect_frames else {"vae/buffer_trials", "lr"}

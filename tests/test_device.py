@@ -51,14 +51,17 @@ def test_every_tensor_of_a_training_iteration_names_its_device(method: str) -> N
     assert train and all(np.isfinite(v) for v in train.values())
 
 
-def test_an_ml1_iteration_names_its_device_too() -> None:
-    trainer = _trainer("metacard", "door-close")
+@pytest.mark.parametrize("method", ["metacard", "rl2", "varibad"])  # the SAC loop and both on-policy agents
+def test_an_ml1_iteration_names_its_device_too(method: str) -> None:
+    trainer = _trainer(method, "door-close")
     try:
         with default_device_meta():
             log = trainer.run_iteration(time.perf_counter)
     finally:
         trainer.close()
-    assert np.isfinite(log.metrics["train/loss/encoder"])
+    assert log.evals
+    train = {k: v for k, v in log.metrics.items() if k.startswith("train/")}
+    assert train and all(np.isfinite(v) for v in train.values())
 
 
 @pytest.mark.parametrize("method", METHODS)

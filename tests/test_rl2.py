@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import io
-import time
 
 import numpy as np
 import pytest
@@ -20,7 +19,7 @@ from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
-from tests.device_checks import count_host_copies, default_device_meta, host_reads
+from tests.device_checks import count_host_copies, host_reads
 
 OBS, ACT = 2, 2
 
@@ -195,18 +194,6 @@ def test_learn_reads_nothing_back_to_the_host() -> None:
     assert calls == []
     assert {k for k, v in stats.items() if isinstance(v, float)} == {"lr"}
     assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
-
-
-@pytest.mark.parametrize("env", ["point-robot", "door-close"])
-def test_every_tensor_of_a_training_iteration_names_its_device(env: str) -> None:
-    cfg, suite, agent, trainer = _trainer(env=env, **{"schedule.eval_every": 1})
-    try:
-        with default_device_meta():
-            log = trainer.run_iteration(time.perf_counter)  # collection, learn and a meta-test
-    finally:
-        trainer.close()
-    assert log.evals and np.isfinite(log.metrics["train/loss/policy"])
-    assert agent.device == torch.device("cpu") and agent.h.device == agent.device
 
 
 def test_acting_makes_one_host_to_device_copy_per_call(monkeypatch: pytest.MonkeyPatch) -> None:

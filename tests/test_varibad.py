@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import io
 import math
-import time
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch
-from tests.device_checks import count_host_copies, default_device_meta, host_reads
+from tests.device_checks import count_host_copies, host_reads
 
 OBS, ACT = 2, 2
 TINY = {
@@ -341,17 +340,6 @@ def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
     assert {k for k, v in stats.items() if isinstance(v, float)} == floats
     assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
     assert agent.buffer.storage["obs"].device == agent.device
-
-
-@pytest.mark.parametrize("env", ["point-robot", "door-close"])
-def test_every_tensor_of_a_training_iteration_names_its_device(env: str) -> None:
-    cfg, suite, agent, trainer = _trainer(env=env, **{"schedule.eval_every": 1})
-    try:
-        with default_device_meta():
-            log = trainer.run_iteration(time.perf_counter)  # collection, learn (PPO + VAE) and a meta-test
-    finally:
-        trainer.close()
-    assert log.evals and np.isfinite(log.metrics["train/vae/loss_reward"])
 
 
 def test_acting_makes_one_host_to_device_copy_per_call(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import math
 import time
 from pathlib import Path
@@ -21,8 +22,9 @@ from harness.onpolicy import TORCH_STREAMS, OnPolicySchedule, trials_from_rollou
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
+from metacard.core.device import fetch_means
 from metacard.core.seeding import seed_torch_init, torch_stream
-from tests.device_checks import host_reads
+from tests.device_checks import count_host_copies, host_reads
 
 METHODS = ("rl2", "varibad")
 
@@ -174,3 +176,48 @@ def test_a_generator_state_from_another_device_type_resumes_deterministically(me
         runs.append(_metrics(resumed.run_iteration(time.perf_counter)))
         resumed.close()
     assert runs[0] == runs[1]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_acting_makes_one_host_to_device_copy_per_call(method: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    trainer = _build(method)
+    trainer.close()
+    agent = trainer.agent
+    agent.reset(3, torch.Generator().manual_seed(1))
+    obs = np.ones((3, trainer.vec.obs_dim), np.float32)
+    with count_host_copies(monkeypatch) as copies:
+        act = agent.act(obs, deterministic=False)
+        agent.observe(obs, act, np.ones(3, np.float32), obs, np.array([True, False, True]))
+    assert copies == ["act", "step_to_device"]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_checkpointed_agent_loaded_from_cpu_tensors_learns_identically(method: str) -> None:
+    trainer = _build(method)
+    trainer.run_iteration(lambda: 0.0)  # weights, optimisers, normalisers, variBAD's VAE buffer, generator
+    trials, _ = trainer.collect(trainer.sample_tasks())
+    trainer.close()
+    agent = trainer.agent
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    other = _build(method)
+    other.close()
+    clone = other.agent
+    clone.load_state_dict(torch.load(buffer, map_location="cpu", weights_only=True))
+    assert fetch_means(clone.learn(trials, 2, 1), 1) == fetch_means(agent.learn(trials, 2, 1), 1)
+    mine, theirs = agent.state_dict(), clone.state_dict()
+    assert _tensors(mine).keys() == _tensors(theirs).keys()
+    for name, t in _tensors(mine).items():
+        assert torch.equal(t, _tensors(theirs)[name]), name
+
+
+def _tensors(state, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Every tensor of a nested state dict by its dotted path."""
+    if isinstance(state, torch.Tensor):
+        return {prefix: state}
+    if isinstance(state, dict):
+        return {k: v for key, sub in state.items() for k, v in _tensors(sub, f"{prefix}.{key}").items()}
+    if isinstance(state, (list, tuple)):
+        return {k: v for i, sub in enumerate(state) for k, v in _tensors(sub, f"{prefix}.{i}").items()}
+    return {}

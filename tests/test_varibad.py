@@ -4,7 +4,6 @@ device contract (on-device VAE buffer, no host sync in ``learn``)."""
 from __future__ import annotations
 
 import copy
-import io
 import math
 
 import numpy as np
@@ -18,11 +17,10 @@ from harness.onpolicy import trials_from_rollout
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
-from metacard.core.device import fetch_means
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch
-from tests.device_checks import count_host_copies, host_reads
+from tests.device_checks import host_reads
 
 OBS, ACT = 2, 2
 TINY = {
@@ -340,30 +338,3 @@ def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
     assert {k for k, v in stats.items() if isinstance(v, float)} == floats
     assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
     assert agent.buffer.storage["obs"].device == agent.device
-
-
-def test_acting_makes_one_host_to_device_copy_per_call(monkeypatch: pytest.MonkeyPatch) -> None:
-    agent = _agent()
-    agent.reset(3, torch.Generator().manual_seed(1))
-    obs = np.ones((3, OBS), np.float32)
-    with count_host_copies(monkeypatch) as copies:
-        act = agent.act(obs, deterministic=False)
-        agent.observe(obs, act, np.ones(3, np.float32), obs, np.array([True, False, True]))
-    assert copies == ["act", "step_to_device"]
-
-
-def test_a_checkpointed_agent_loaded_from_cpu_tensors_learns_identically() -> None:
-    cfg, suite, agent, trainer = _trainer()
-    trainer.run_iteration(lambda: 0.0)  # weights, optimisers, normalisers, VAE buffer and generator all moved
-    trials, _ = trainer.collect(trainer.sample_tasks())
-    trainer.close()
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    _, _, clone, other = _trainer()
-    other.close()
-    clone.load_state_dict(torch.load(buffer, map_location="cpu", weights_only=True))
-    assert fetch_means(clone.learn(trials, 2, 1), 1) == fetch_means(agent.learn(trials, 2, 1), 1)
-    for name, net in agent._nets().items():
-        theirs = clone._nets()[name].state_dict()
-        assert all(torch.equal(v, theirs[k]) for k, v in net.state_dict().items()), name

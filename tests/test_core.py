@@ -70,6 +70,18 @@ def test_ring_buffer_keeps_the_newest_transitions_and_clear_empties_one_task() -
         multi.sample(torch.tensor([1]), 1, torch.Generator())
 
 
+def test_one_add_may_list_a_task_several_times() -> None:
+    # tasks are drawn with replacement (half-cheetah-dir has 2 train tasks for 5 slots): the storage must
+    # grow for the sum of a task's batches, and the batches land in order
+    buf = MultiTaskReplay(2, 2, 1, capacity=5000)
+    buf.add_many([0, 1, 0, 0], [_transitions(0, e, 600) for e in range(4)])
+    assert buf.size(0) == 1800 and buf.size(1) == 600
+    act = buf.rows(0)["act"][:, 0]
+    np.testing.assert_array_equal(act[:600], 0 + np.arange(600))
+    np.testing.assert_array_equal(act[600:1200], 200 + np.arange(600))
+    np.testing.assert_array_equal(act[1200:], 300 + np.arange(600))
+
+
 def test_buffer_state_round_trip() -> None:
     buf = MultiTaskReplay(2, 2, 1, 10)
     buf.add(1, _transitions(1, 2, 13))

@@ -66,7 +66,10 @@ class MultiTaskReplay:
         if not packed:
             return
         rows = torch.as_tensor(np.concatenate(packed), device=self.device)
-        self._grow(min(self.capacity, max(int(self.sizes[t]) + len(p) for t, p in zip(task_ids, packed))))
+        needed = {int(t): int(self.sizes[t]) for t in task_ids}
+        for t, p in zip(task_ids, packed, strict=True):  # a task may come more than once (drawn with replacement)
+            needed[int(t)] += len(p)
+        self._grow(min(self.capacity, max(needed.values())))
         start = 0
         for t, p in zip(task_ids, packed, strict=True):
             self._write(int(t), rows[start : start + len(p)])

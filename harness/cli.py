@@ -210,7 +210,7 @@ def _add_device(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument(
         "--precision",
         default="fp32",
-        choices=("fp32", "bf16"),
+        choices=("fp32", "bf16"),  # metacard.core.device.PRECISIONS, without importing torch at parse time
         help="bf16: autocast of the SAC-family updates (fp32 master weights); part of the config hash",
     )
 

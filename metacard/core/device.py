@@ -45,8 +45,7 @@ def resolve_device(name: str) -> torch.device:
 def configure_matmul(device: torch.device, precision: str) -> None:
     """fp32 on CUDA allows TF32 matmuls (recorded as the run's ``tf32`` tag); the CPU is left exact."""
     if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = precision == "fp32"
-        torch.backends.cudnn.allow_tf32 = precision == "fp32"
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = uses_tf32(device, precision)
 
 
 def uses_tf32(device: torch.device, precision: str) -> bool:

@@ -38,9 +38,8 @@ class TransitionBatch:
         return TransitionBatch(**{f.name: getattr(self, f.name).flatten(0, 1) for f in fields(self)})
 
     @staticmethod
-    def from_numpy(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu") -> TransitionBatch:
-        """One host→device copy per field."""
-        return TransitionBatch(**{k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in arrays.items()})
+    def from_numpy(arrays: dict[str, np.ndarray]) -> TransitionBatch:
+        return TransitionBatch(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in arrays.items()})
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.config import DataConfig, EncoderConfig, NetConfig, SACConfig
-from metacard.core.device import restore_generator
+from metacard.core.device import restore_generators
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
 from metacard.core.nets import MLP, EnsembleMLP
 from metacard.core.sac import Temperature, bellman_target, policy_loss, repeat_per_task, soft_update
@@ -35,6 +35,7 @@ class PEARLConfig:
 
 @dataclass(frozen=True)
 class PEARLCriticLosses:
+    # every field is per seed [K]
     q: Tensor  # Σ_j mean((Q_j(s, a, z) − y)²), y = scale·r + (1 − d)·γ·V̄(s', z)
     kl: Tensor  # kl_weight · Σ_tasks KL(q(z|c) ‖ N(0, I))
     q_mean: Tensor  # mean Q prediction, for logging
@@ -43,6 +44,7 @@ class PEARLCriticLosses:
 
 @dataclass(frozen=True)
 class PEARLActorLosses:
+    # every field is per seed [K]
     v: Tensor  # mean((V(s, z̄) − [min_j Q_j(s, ã, z̄) − α log π(ã|s, z̄)])²)
     policy: Tensor  # mean(α log π(ã|s, z̄) − min_j Q_j(s, ã, z̄)) + rlkit regularisers
     temperature: Tensor  # SAC v2 temperature loss (0 with oyster's fixed α = 1)
@@ -60,7 +62,14 @@ class PEARLAgent(SetEncoderAgent):
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
         self.temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
-        lr = cfg.net.lr
+        self.build_optimizers()
+
+    def networks(self) -> dict[str, nn.Module]:
+        names = ("encoder", "policy", "qf", "vf", "target_vf", "temperature")
+        return {n: getattr(self, n) for n in names}
+
+    def build_optimizers(self) -> None:
+        lr, sac = self.cfg.net.lr, self.cfg.sac
         self.optimizers = {
             name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr)
             for name in ("encoder", "policy", "qf", "vf")
@@ -69,34 +78,35 @@ class PEARLAgent(SetEncoderAgent):
             self.optimizers["temperature"] = torch.optim.Adam(self.temperature.parameters(), lr=sac.temperature_lr)
 
     def critic_losses(self, batch: TrainBatch) -> tuple[PEARLCriticLosses, Tensor]:
-        """Q and KL losses, and z per RL transition [T*B, Z] (reparameterised, not detached)."""
+        """Q and KL losses, and z per RL transition [K, T*B, Z] (reparameterised, not detached)."""
         sac = self.cfg.sac
         belief, z_task = self.encode(batch.context)
-        rl = batch.rl.flat()  # [T*B, *]
+        rl = batch.rl.flat()  # [K, T*B, *]
         z = repeat_per_task(z_task, self.data_spec.batch_size)
-        q_pred = self.qf(torch.cat([rl.obs, rl.act, z], -1))  # [2, T*B, 1]; z kept: the Bellman error trains q(z|c)
+        q_pred = self.qf(torch.cat([rl.obs, rl.act, z], -1))  # [K, 2, T*B, 1]; z kept: the Bellman error trains q(z|c)
         with torch.no_grad():
             v_next = self.target_vf(torch.cat([rl.next_obs, z], -1))
             y = bellman_target(rl.rew, rl.terminated, v_next, sac.reward_scale, sac.discount)
-        q_loss = (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+        q_loss = (q_pred - y.unsqueeze(-3)).pow(2).mean(dim=(-2, -1)).sum(-1)
         kl = (
-            self.cfg.encoder.kl_weight * belief.kl_to_standard_normal().sum()
+            self.cfg.encoder.kl_weight * belief.kl_to_standard_normal().sum(-1)
             if self.cfg.encoder.information_bottleneck
-            else torch.zeros((), device=self.device)
+            else torch.zeros(self.num_seeds, device=self.device)
         )
         stats = belief.diagnostics() if self.cfg.encoder.information_bottleneck else {}
-        return PEARLCriticLosses(q_loss, kl, q_pred.mean().detach(), stats), z
+        return PEARLCriticLosses(q_loss, kl, q_pred.mean((-3, -2, -1)).detach(), stats), z
 
     def actor_losses(self, obs: Tensor, z_bar: Tensor) -> PEARLActorLosses:
         """V and policy losses on z̄ = z detached: the encoder gets nothing from them (oyster agent.py)."""
         sac = self.cfg.sac
         obs_z = torch.cat([obs, z_bar], -1)
-        pi = self.policy(obs_z, generator=self.generator)
-        q_new = self.qf(torch.cat([obs, pi.action, z_bar], -1)).min(dim=0).values  # [T*B, 1]
-        alpha = self.temperature.value
-        v_loss = (self.vf(obs_z) - (q_new - alpha * pi.log_prob).detach()).pow(2).mean()
+        pi = self.policy(obs_z, generators=self.generators)
+        q_new = self.qf(torch.cat([obs, pi.action, z_bar], -1)).min(dim=-3).values  # [K, T*B, 1]
+        alpha = self.temperature.weight
+        v_loss = (self.vf(obs_z) - (q_new - alpha * pi.log_prob).detach()).pow(2).mean((-2, -1))
         pol = policy_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
-        return PEARLActorLosses(v_loss, pol, self.temperature.loss(pi.log_prob), pi.log_prob.mean().detach())
+        log_pi_mean = pi.log_prob.mean((-2, -1)).detach()
+        return PEARLActorLosses(v_loss, pol, self.temperature.loss(pi.log_prob), log_pi_mean)
 
     def update(self, batch: TrainBatch) -> dict[str, Tensor]:
         # oyster's order: the encoder and Q step on (KL + Q loss); then V, its target and the
@@ -104,7 +114,7 @@ class PEARLAgent(SetEncoderAgent):
         critic, z = self.critic_losses(batch)
         self._step(("encoder", "qf"), critic.q + critic.kl)
         actor = self.actor_step(batch.rl.flat().obs, z.detach())
-        # 0-dim tensors, left on the device: the loop fetches an iteration's sums at once (docs/device.md)
+        # [K] tensors, left on the device: the loop fetches an iteration's sums at once (docs/device.md)
         return {
             "loss/q": critic.q.detach(),
             "loss/kl": critic.kl.detach(),
@@ -128,17 +138,18 @@ class PEARLAgent(SetEncoderAgent):
         return actor
 
     def _step(self, names: tuple[str, ...], loss: Tensor) -> None:
+        """One optimiser step of the named networks on a per-seed loss [K]: the sum gives each seed its own gradient."""
         params = [p for n in names for p in getattr(self, n).parameters()]
         for n in names:
             self.optimizers[n].zero_grad()
-        loss.backward(inputs=params)  # only the stepped networks receive gradients
+        loss.sum().backward(inputs=params)  # only the stepped networks receive gradients
         for n in names:
             self.optimizers[n].step()
 
     def state_dict(self) -> dict[str, Any]:
-        nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "qf", "vf", "target_vf", "temperature")}
+        nets = {n: net.state_dict() for n, net in self.networks().items()}
         opts = {n: o.state_dict() for n, o in self.optimizers.items()}
-        return {"nets": nets, "optimizers": opts, "generator": self.generator.get_state()}
+        return {"nets": nets, "optimizers": opts, "generators": [g.get_state() for g in self.generators]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore from a state on any device (checkpoints load onto the CPU): module and Adam states are
@@ -147,7 +158,7 @@ class PEARLAgent(SetEncoderAgent):
             getattr(self, n).load_state_dict(s)
         for n, s in state["optimizers"].items():
             self.optimizers[n].load_state_dict(copy.deepcopy(s))  # Adam would alias the source's moment tensors
-        restore_generator(self.generator, state["generator"])
+        restore_generators(self.generators, state["generators"])
 
 
 METHOD = MethodSpec(

@@ -115,7 +115,7 @@ class OffPolicyTrainer:
         context = self.enc_buffer.sample(task_ids, spec.context_size, g)
         rl = self.rl_buffer.sample(task_ids, spec.batch_size, g)
         extra = self.enc_buffer.sample(task_ids, spec.context_size, g) if spec.num_context_draws > 1 else None
-        return TrainBatch(task_ids, context, rl, extra)
+        return TrainBatch.stack([TrainBatch(task_ids, context, rl, extra)])  # the seed axis, K = 1
 
     def train_iteration(self) -> dict[str, float]:
         """``num_train_steps_per_itr`` updates; their statistics are summed on the device and fetched once."""

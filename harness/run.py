@@ -37,7 +37,6 @@ from harness.tracking import Tracker, git_sha
 from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json
 from metacard.core.device import configure_matmul, resolve_device, uses_tf32
-from metacard.core.seeding import seed_torch_init, torch_stream
 
 LOCK_NAME = "run.lock"
 CHECKPOINT_TAG = "harness.checkpoint"
@@ -159,8 +158,7 @@ def _run_locked(
     suite = make_suite(cfg.env, cfg.seed, cfg.suite)
     spec = get_method(cfg.method)
     probe = suite.make_env()
-    seed_torch_init(cfg.seed)
-    agent = spec.build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(cfg.seed, "train", device))
+    agent = spec.build_seeds(cfg.algo, probe.obs_dim, probe.act_dim, [cfg.seed], device)
     probe.close()
     trainer = make_trainer(cfg, suite, agent)
     try:

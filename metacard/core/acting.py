@@ -6,6 +6,7 @@ implements the `MetaAgent` acting calls. Methods subclass it and add ``update``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TypeVar
 
 import numpy as np
@@ -15,21 +16,27 @@ from torch import Tensor, nn
 from metacard.core.config import EncoderConfig
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim, context_features
 from metacard.core.nets import TanhGaussianPolicy
+from metacard.core.seeds import merge_modules
 from metacard.core.types import Belief, DataSpec, TransitionBatch
 
 M = TypeVar("M", bound=nn.Module)
+A = TypeVar("A", bound="SetEncoderAgent")
 
 
 class SetEncoderAgent:
-    """Batched acting for E slots with z ~ q(z | online context) held fixed within an episode."""
+    """Batched acting for E slots with z ~ q(z | online context) held fixed within an episode.
+
+    With K seeds (`merge_seeds`) the slots are seed-major: slot ``k * E + e`` is slot e of seed k,
+    acted on by seed k's networks with draws from seed k's acting generator.
+    """
 
     encoder: ProductOfGaussiansEncoder
     policy: TanhGaussianPolicy
     use_next_obs: bool
-    generator: torch.Generator
-    """Training stream (z samples inside ``update``); acting draws come from ``reset``'s generator."""
+    generators: list[torch.Generator]
+    """Training streams, one per seed (z samples inside ``update``); acting draws come from ``reset``'s."""
     device: torch.device
-    """The training generator's device: every network, optimiser state and tensor of the agent lives there."""
+    """The training generators' device: every network, optimiser state and tensor of the agent lives there."""
 
     def init_acting(
         self,
@@ -40,11 +47,11 @@ class SetEncoderAgent:
         act_dim: int,
         generator: torch.Generator,
     ) -> None:
-        """Build the acting half every set-encoder method shares: q(z | c) and π(a | s, z)."""
+        """Build the acting half every set-encoder method shares: q(z | c) and π(a | s, z), for one seed."""
         self.latent_dim = encoder.latent_dim
         self.data_spec = data
         self.use_next_obs = encoder.use_next_obs
-        self.generator = generator
+        self.generators = [generator]
         self.device = generator.device
         self.encoder = self.on_device(
             ProductOfGaussiansEncoder(
@@ -56,19 +63,45 @@ class SetEncoderAgent:
         )
         self.policy = self.on_device(TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim))
 
+    @property
+    def num_seeds(self) -> int:
+        return len(self.generators)
+
     def on_device(self, module: M) -> M:
         """A network initialised on the CPU (the same weights on every device), moved to the agent's device."""
         return module.to(self.device)
 
-    def reset(self, num_envs: int, generator: torch.Generator) -> None:
-        self._act_rng = generator
+    # ---- the seed axis ------------------------------------------------------------------------
+    def networks(self) -> dict[str, nn.Module]:
+        """Every network of the agent by name (checkpointed, and stacked by `merge_seeds`)."""
+        raise NotImplementedError
+
+    def build_optimizers(self) -> None:
+        """(Re)create the optimisers on the networks' current parameters."""
+        raise NotImplementedError
+
+    def merge_seeds(self: A, others: list[A]) -> A:
+        """This agent and ``others`` (each one seed, built alike) as one agent of K seeds, in that order."""
+        for name, net in self.networks().items():
+            merge_modules([net, *(o.networks()[name] for o in others)])
+        self.generators = [g for a in (self, *others) for g in a.generators]
+        self.build_optimizers()
+        return self
+
+    # ---- acting -------------------------------------------------------------------------------
+    def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
+        self._act_rngs = [generator] if isinstance(generator, torch.Generator) else list(generator)
+        if len(self._act_rngs) != self.num_seeds or num_envs % self.num_seeds:
+            raise ValueError(f"{num_envs} slots and {len(self._act_rngs)} generators for {self.num_seeds} seeds")
+        self._slots_per_seed = num_envs // self.num_seeds
         self._context: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
-        self.z = self.encoder.prior(num_envs).sample(generator)  # [E, Z]
+        self.z = self.encoder.prior(self._slots_per_seed).sample(self._act_rngs)  # [K, E, Z]
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         with torch.inference_mode():
-            x = torch.cat([torch.as_tensor(obs, dtype=torch.float32, device=self.device), self.z], dim=-1)
-            return self.policy.act(x, deterministic=deterministic, generator=self._act_rng).cpu().numpy()
+            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(*self.z.shape[:2], -1)
+            a = self.policy.act(torch.cat([o, self.z], dim=-1), deterministic=deterministic, generators=self._act_rngs)
+            return a.flatten(0, 1).cpu().numpy()
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray
@@ -81,26 +114,34 @@ class SetEncoderAgent:
             self._context[slot].append(rows[slot])
 
     def _online_belief(self, slot: int) -> Belief:
+        """Slot's posterior under its seed's encoder [1, 1, Z] (the prior where its context is empty)."""
         rows = self._context[slot]
         if not rows:
-            return self.encoder.prior(1)
+            return self.encoder.prior(1, num_seeds=1)
         with torch.no_grad():
-            return self.encoder.infer(torch.as_tensor(np.stack(rows), device=self.device)[None])
+            x = torch.as_tensor(np.stack(rows), device=self.device)[None, None]
+            return self.encoder.infer(x, seed=slot // self._slots_per_seed)
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         for slot in slots:
-            belief = self._online_belief(int(slot)) if infer else self.encoder.prior(1)
-            self.z[int(slot)] = belief.sample(self._act_rng)[0]
+            k, e = divmod(int(slot), self._slots_per_seed)
+            belief = self._online_belief(int(slot)) if infer else self.encoder.prior(1, num_seeds=1)
+            self.z[k, e] = belief.sample([self._act_rngs[k]])[0, 0]
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
+        features = context_features(context, self.use_next_obs)  # [S, N, C]
+        seed_of = np.asarray(slots) // self._slots_per_seed
         with torch.no_grad():
-            belief = self.encoder.infer(context_features(context, self.use_next_obs))
-            self.z[torch.as_tensor(slots, dtype=torch.long, device=self.device)] = belief.sample(self._act_rng)
+            for k in np.unique(seed_of):
+                mine = np.flatnonzero(seed_of == k)
+                belief = self.encoder.infer(features[torch.as_tensor(mine, device=self.device)][None], seed=int(k))
+                rows = torch.as_tensor(np.asarray(slots)[mine] % self._slots_per_seed, device=self.device)
+                self.z[int(k), rows] = belief.sample([self._act_rngs[int(k)]])[0]
 
     def belief_mean(self) -> np.ndarray:
-        return torch.cat([self._online_belief(s).mean for s in range(len(self._context))]).cpu().numpy()
+        return torch.cat([self._online_belief(s).mean[0] for s in range(len(self._context))]).cpu().numpy()
 
     def encode(self, context: TransitionBatch) -> tuple[Belief, Tensor]:
-        """Training-time posterior [T, Z] and one reparameterised z per task [T, Z]."""
+        """Training-time posterior [K, T, Z] and one reparameterised z per seed and task [K, T, Z]."""
         belief = self.encoder.infer(context_features(context, self.use_next_obs))
-        return belief, belief.sample(self.generator)
+        return belief, belief.sample(self.generators)

@@ -78,6 +78,14 @@ def fetch_means(sums: Mapping[str, Tensor | float], n: int, prefix: str = "") ->
     return out
 
 
+def restore_generators(generators: list[torch.Generator], states: list[Tensor]) -> None:
+    """`restore_generator` for one generator per seed; the counts must agree."""
+    if len(states) != len(generators):
+        raise ValueError(f"{len(states)} generator states for {len(generators)} seeds")
+    for g, s in zip(generators, states, strict=True):
+        restore_generator(g, s)
+
+
 def restore_generator(generator: torch.Generator, state: Tensor) -> None:
     """Set a generator from a checkpointed state. A state of another device type (a CPU checkpoint resumed
     on CUDA, or back) cannot be set: the stream is then reseeded from a hash of that state, so the resumed

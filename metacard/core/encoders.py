@@ -15,7 +15,7 @@ MIN_VAR = 1e-7  # PEARL clamps per-transition variances at 1e-7 before the produ
 
 
 def context_features(context: TransitionBatch, use_next_obs: bool) -> Tensor:
-    """Per-transition encoder input [T, N, C]: (s, a, r) or (s, a, r, s')."""
+    """Per-transition encoder input [(K,) T, N, C]: (s, a, r) or (s, a, r, s')."""
     parts = [context.obs, context.act, context.rew]
     if use_next_obs:
         parts.append(context.next_obs)
@@ -27,11 +27,11 @@ def context_dim(obs_dim: int, act_dim: int, use_next_obs: bool) -> int:
 
 
 def product_of_gaussians(mu: Tensor, var: Tensor) -> Belief:
-    """Combine N per-transition Gaussian factors [T, N, Z] into one diagonal Gaussian [T, Z]."""
+    """Combine N per-transition Gaussian factors [(K,) T, N, Z] into one diagonal Gaussian [(K,) T, Z]."""
     var = var.clamp_min(MIN_VAR)
-    precision = var.reciprocal().sum(dim=1)
+    precision = var.reciprocal().sum(dim=-2)
     post_var = precision.reciprocal()
-    post_mean = post_var * (mu / var).sum(dim=1)
+    post_mean = post_var * (mu / var).sum(dim=-2)
     return Belief(post_mean, post_var)
 
 
@@ -55,16 +55,19 @@ class ProductOfGaussiansEncoder(nn.Module):
     def device(self) -> torch.device:
         return self.net.last.weight.device
 
-    def prior(self, num_tasks: int) -> Belief:
-        z = torch.zeros(num_tasks, self.latent_dim, device=self.device)
+    def prior(self, num_tasks: int, num_seeds: int | None = None) -> Belief:
+        """p(z) [K, T, Z]; K is the encoder's number of seeds unless given (1 for one seed's slots)."""
+        k = self.net.last.weight.shape[0] if num_seeds is None else num_seeds
+        z = torch.zeros(k, num_tasks, self.latent_dim, device=self.device)
         return Belief(z, torch.ones_like(z) if self.information_bottleneck else z.clone())
 
-    def infer(self, context: Tensor) -> Belief:
+    def infer(self, context: Tensor, seed: int | None = None) -> Belief:
+        """q(z | c) [K, T, Z] from context features [K, T, N, C]; with ``seed``, that seed's alone [1, T, Z]."""
         if self.latent_dim == 0:  # no task inference: skip the per-transition MLP
-            return self.prior(context.shape[0])
-        out = self.net(context)  # [T, N, 2Z] or [T, N, Z]
+            return self.prior(context.shape[1], context.shape[0])
+        out = self.net(context, seed)  # [K, T, N, 2Z] or [K, T, N, Z]
         if not self.information_bottleneck:
-            mean = out.mean(dim=1)
+            mean = out.mean(dim=-2)
             return Belief(mean, torch.zeros_like(mean))
         mu, pre_var = out.split(self.latent_dim, dim=-1)
         return product_of_gaussians(mu, F.softplus(pre_var))

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
 
 from metacard.core.protocols import MetaAgent
+from metacard.core.seeding import seed_torch_init, torch_stream
 
 TaskChanges = Literal["reward", "dynamics", "both"]
 
@@ -33,6 +34,20 @@ class MethodSpec:
     """Default adjustments for what varies between tasks (e.g. s' in the context for dynamics tasks)."""
     suite_overrides: Mapping[str, Any] = field(default_factory=dict)
     """Suite options the method needs, applied before the user's (the oracle's ``observe_task``)."""
+
+    def build_seeds(self, cfg: Any, obs_dim: int, act_dim: int, seeds: Sequence[int], device: torch.device) -> Any:
+        """One agent training ``seeds`` together (issue #11): each seed built exactly as a lone run builds it
+        (weights from ``seed_torch_init(seed)``, training stream ``torch_stream(seed, "train")``), then merged
+        along the seed axis. One seed is the ordinary agent."""
+        agents = []
+        for seed in seeds:
+            seed_torch_init(seed)
+            agents.append(self.build(cfg, obs_dim, act_dim, torch_stream(seed, "train", device)))
+        if len(agents) == 1:
+            return agents[0]
+        if not hasattr(agents[0], "merge_seeds"):
+            raise ValueError(f"{self.name} cannot train several seeds in one process yet (issue #11)")
+        return agents[0].merge_seeds(agents[1:])
 
 
 SAC_FAMILY_BUDGETS: Mapping[str, Mapping[str, Any]] = {

@@ -1,0 +1,58 @@
+"""The seed axis (issue #11): K seeds of one configuration trained as one batched network.
+
+Every SAC-family network holds its parameters with a leading seed axis ``[K, ...]`` and every
+tensor of an update is ``[K, ...]``; K = 1 is the ordinary run, not a second code path. Seeds stay
+independent because nothing mixes the axis:
+
+- each seed's parameters, Adam moments and target networks are its own slices (Adam and Polyak
+  averaging are elementwise);
+- losses are reduced per seed to ``[K]`` and stepped as their sum, so seed k's gradient is the one
+  it would get alone;
+- every random draw comes from the seed's own generator (`randn`, `randint`).
+
+A K-seed agent is K ordinary agents, each built under its own seed exactly as a lone run builds
+it, merged with `merge_seeds`: seed k starts from the weights it would have alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+Generators = Sequence[torch.Generator]
+"""One generator per seed, in seed order."""
+
+
+def randn(shape: Sequence[int], generators: Generators, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """Standard normal draws [K, *shape], row k from seed k's generator (as a lone run would draw them)."""
+    draws = [torch.randn(tuple(shape), generator=g, dtype=dtype, device=device) for g in generators]
+    return draws[0][None] if len(draws) == 1 else torch.stack(draws)
+
+
+def randint(high: int, shape: Sequence[int], generators: Generators, device: torch.device) -> Tensor:
+    """Uniform integers in [0, high) [K, *shape], row k from seed k's generator."""
+    draws = [torch.randint(0, high, tuple(shape), generator=g, device=device) for g in generators]
+    return draws[0][None] if len(draws) == 1 else torch.stack(draws)
+
+
+def merge_modules(modules: Sequence[nn.Module]) -> nn.Module:
+    """One module whose every parameter is the concatenation of the modules' along the seed axis.
+
+    The modules must share a structure and hold a leading seed axis of size 1 (the networks of
+    `metacard.core.nets`). ``requires_grad`` is kept; the first module is changed in place.
+    """
+    first = modules[0]
+    others = [dict(m.named_parameters()) for m in modules[1:]]
+    for name, p in list(first.named_parameters()):
+        owner_name, _, leaf = name.rpartition(".")
+        owner = first.get_submodule(owner_name)
+        merged = torch.cat([p.data, *(o[name].data for o in others)])
+        setattr(owner, leaf, nn.Parameter(merged, requires_grad=p.requires_grad))
+    return first
+
+
+def num_seeds(module: nn.Module) -> int:
+    """K: the size of the leading seed axis of the module's parameters."""
+    return next(module.parameters()).shape[0]

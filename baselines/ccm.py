@@ -18,8 +18,9 @@ PEARL (`baselines.pearl`) plus:
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from metacard.core.config import EncoderConfig, NetConfig, SACConfig, check
 from metacard.core.encoders import context_features
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec
 from metacard.core.sac import bellman_target, soft_update
+from metacard.core.seeds import randint
 from metacard.core.types import TrainBatch, TransitionBatch
 
 
@@ -79,35 +81,37 @@ class CCMConfig(PEARLConfig):
 
 
 def bilinear_logits(z_a: Tensor, z_k: Tensor, w: Tensor) -> Tensor:
-    """CURL's score zₐᵀ W z_k against every key, minus the row max: z_a [..., Z], z_k [K, Z], w [Z, Z] -> [..., K]."""
-    logits = z_a @ w @ z_k.T
+    """CURL's score zₐᵀ W z_k against every key, minus the row max, per seed:
+    z_a [K, ..., Z], z_k [K, T, Z] (T keys), w [K, Z, Z] -> [K, ..., T]."""
+    rows = z_a.reshape(z_a.shape[0], -1, z_a.shape[-1])  # [K, M, Z]
+    logits = (rows @ w @ z_k.mT).reshape(*z_a.shape[:-1], z_k.shape[-2])
     return logits - logits.max(dim=-1, keepdim=True).values  # for stability; cross-entropy is shift-invariant
 
 
 def own_task_cross_entropy(logits: Tensor) -> Tensor:
-    """−log softmax(logits)[own task] for logits [T, ..., T] whose row t belongs to task t: [T, ...]."""
-    t = logits.shape[0]
-    own = torch.arange(t, device=logits.device).view(t, *([1] * (logits.dim() - 1)))
+    """−log softmax(logits)[own task] for logits [K, T, ..., T] whose row t belongs to task t: [K, T, ...]."""
+    t = logits.shape[1]
+    own = torch.arange(t, device=logits.device).view(1, t, *([1] * (logits.dim() - 2)))
     return -logits.log_softmax(dim=-1).gather(-1, own.expand(*logits.shape[:-1], 1)).squeeze(-1)
 
 
 def info_nce(logits: Tensor) -> Tensor:
-    """InfoNCE over tasks: mean cross-entropy of [T, T] logits with the diagonal as labels."""
-    return own_task_cross_entropy(logits).mean()
+    """InfoNCE over tasks per seed [K]: mean cross-entropy of [K, T, T] logits with the diagonal as labels."""
+    return own_task_cross_entropy(logits).mean(-1)
 
 
 def information_gain(score: nn.Module, z_prev: Tensor, z_new: Tensor, keys: Tensor) -> Tensor:
-    """r_int = CE(z_prev) − CE(z_new) [T, ...]: the drop in the contrastive loss of task t's row
-    (official `explore_reward`); z_prev, z_new [T, ..., Z], keys [T, Z] (task t's key is row t)."""
+    """r_int = CE(z_prev) − CE(z_new) [K, T, ...]: the drop in the contrastive loss of task t's row
+    (official `explore_reward`); z_prev, z_new [K, T, ..., Z], keys [K, T, Z] (task t's key is row t)."""
     return own_task_cross_entropy(score(z_prev, keys)) - own_task_cross_entropy(score(z_new, keys))
 
 
 class BilinearScore(nn.Module):
-    """The learnable W of zₐᵀ W z_k, initialised U(0, 1) as in the official code."""
+    """The learnable W of zₐᵀ W z_k per seed [K, Z, Z], initialised U(0, 1) as in the official code."""
 
     def __init__(self, latent_dim: int) -> None:
         super().__init__()
-        self.weight = nn.Parameter(torch.rand(latent_dim, latent_dim))
+        self.weight = nn.Parameter(torch.rand(latent_dim, latent_dim)[None])  # one seed; merge_seeds stacks
 
     def forward(self, z_a: Tensor, z_k: Tensor) -> Tensor:
         return bilinear_logits(z_a, z_k, self.weight)
@@ -115,17 +119,21 @@ class BilinearScore(nn.Module):
 
 @dataclass(frozen=True)
 class CCMContrastiveLosses:
+    # every field is per seed [K]
     nce: Tensor  # contrastive_weight · InfoNCE(zₐ(c), z_k(c')): trains the encoder and W
     accuracy: Tensor  # fraction of tasks whose own key scores highest, for logging
 
 
 @dataclass(frozen=True)
 class IntrinsicReward:
-    """What the exploration agent trains on, recomputed at update time for the RL batch [T*B, *]."""
+    """What the exploration agent trains on, recomputed at update time for the RL batch [K, T*B, *]."""
 
-    z_prev: Tensor  # [T*B, Z] posterior mean of a context prefix of the task (the exploration policy's input)
-    z_new: Tensor  # [T*B, Z] the same prefix plus the transition
-    r_int: Tensor  # [T*B, 1] CE(z_prev) − CE(z_new) against the key encoder's z of every task
+    z_prev: Tensor  # [K, T*B, Z] posterior mean of a context prefix of the task (the exploration policy's input)
+    z_new: Tensor  # [K, T*B, Z] the same prefix plus the transition
+    r_int: Tensor  # [K, T*B, 1] CE(z_prev) − CE(z_new) against the key encoder's z of every task
+
+
+C = TypeVar("C", bound="CCMAgent")
 
 
 class CCMAgent(PEARLAgent):
@@ -135,38 +143,58 @@ class CCMAgent(PEARLAgent):
         self.data_spec = cfg.data.spec(num_context_draws=2)  # CCM's positive pairs
         self.key_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.score = self.on_device(BilinearScore(cfg.encoder.latent_dim))
-        self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=cfg.net.lr)
         # The exploration agent is PEARL's SAC again (official: qf1_exp, qf2_exp, vf_exp, policy_exp),
-        # reading z from our encoder and never training it.
+        # reading z from our encoder and never training it; it shares our training streams.
         self.explorer = PEARLAgent(cfg, obs_dim, act_dim, generator)
         self.explorer.encoder = self.encoder
-        del self.explorer.optimizers["encoder"]
-        self.num_updates = 0
+        self.build_optimizers()
+        self.num_updates = 0  # every seed steps together: one count for all
+
+    # ---- the seed axis --------------------------------------------------------------------------
+    def networks(self) -> dict[str, nn.Module]:
+        """PEARL's, the key encoder, W and the explorer's own networks (``explorer.*``; its encoder is ours)."""
+        explorer = {f"explorer.{n}": m for n, m in self.explorer.networks().items() if n != "encoder"}
+        return {**super().networks(), "key_encoder": self.key_encoder, "score": self.score, **explorer}
+
+    def build_optimizers(self) -> None:
+        super().build_optimizers()
+        if hasattr(self, "explorer"):  # PEARL's __init__ builds its optimisers before W and the explorer exist
+            self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=self.cfg.net.lr)
+            self.explorer.build_optimizers()
+            del self.explorer.optimizers["encoder"]  # ours, trained by our losses only
+
+    def merge_seeds(self: C, others: list[C]) -> C:
+        merged = super().merge_seeds(others)
+        merged.explorer.generators = merged.generators  # every seed's explorer draws from its agent's stream
+        return merged
 
     # ---- acting: the exploration policy for the first explore_episodes episodes ----------------
-    def reset(self, num_envs: int, generator: torch.Generator) -> None:
+    def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
         super().reset(num_envs, generator)
         self._episodes = np.zeros(num_envs, np.int64)
-        # running product-of-Gaussians statistics of the online context (Σ precision, Σ precision · mean)
-        self._precision = torch.zeros(num_envs, self.latent_dim, device=self.device)
-        self._weighted_mean = torch.zeros(num_envs, self.latent_dim, device=self.device)
+        # running product-of-Gaussians statistics of the online context (Σ precision, Σ precision · mean), [K, E, Z]
+        self._precision = torch.zeros(*self.z.shape, device=self.device)
+        self._weighted_mean = torch.zeros(*self.z.shape, device=self.device)
 
     def exploring(self) -> np.ndarray:
-        """[E] bool: slots acting with the exploration policy."""
+        """[K*E] bool: slots acting with the exploration policy."""
         return self._episodes < self.cfg.explore_episodes
 
     def exploration_z(self) -> Tensor:
-        """z_prev [E, Z]: the posterior mean of each slot's online context so far (the prior mean 0 when empty)."""
+        """z_prev [K, E, Z]: the posterior mean of each slot's online context so far (the prior mean 0 when empty)."""
         return torch.where(self._precision > 0, self._weighted_mean / self._precision.clamp_min(1e-12), 0.0)
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        action = super().act(obs, deterministic)
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
+        action = super().act(obs, deterministic, active)
         explore = self.exploring()
         if explore.any():
+            # seed k draws exploration noise exactly where it would alone: when it acts (some slot active)
+            # and some slot of it explores; otherwise its exploration actions are unused and draw nothing
+            rngs = self.drawing_rngs(explore, active)
             with torch.no_grad():
-                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(*self.z.shape[:2], -1)
                 x = torch.cat([obs_t, self.exploration_z()], dim=-1)
-                a_exp = self.explorer.policy.act(x, deterministic, self._act_rng).cpu().numpy()
+                a_exp = self.explorer.policy.act(x, deterministic, rngs).flatten(0, 1).cpu().numpy()
             action = np.where(explore[:, None], a_exp, action)
         return action
 
@@ -176,12 +204,16 @@ class CCMAgent(PEARLAgent):
         super().observe(obs, act, rew, next_obs, active)
         slots = np.flatnonzero(active & self.exploring())
         if len(slots):  # z_prev changes with every transition (official: the context is re-encoded each step)
-            rows = torch.as_tensor(np.stack([self._context[s][-1] for s in slots]), device=self.device)
-            index = torch.as_tensor(slots, device=self.device)
+            # every slot's row through its seed's encoder in one call [K, E, C] (zeros where nothing is added)
+            rows = np.zeros((len(self._context), len(self._context[slots[0]][-1])), np.float32)
+            rows[slots] = np.stack([self._context[s][-1] for s in slots])
+            seed, slot = (torch.as_tensor(i, device=self.device) for i in np.divmod(slots, self._slots_per_seed))
             with torch.no_grad():
-                mean, precision = self.row_factors(rows)
-            self._precision[index] += precision
-            self._weighted_mean[index] += precision * mean
+                mean, precision = self.row_factors(
+                    torch.as_tensor(rows, device=self.device).reshape(*self.z.shape[:2], -1)
+                )
+            self._precision[seed, slot] += precision[seed, slot]
+            self._weighted_mean[seed, slot] += (precision * mean)[seed, slot]
 
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         super().end_episode(slots, infer)
@@ -194,42 +226,44 @@ class CCMAgent(PEARLAgent):
         self._episodes[slots] = np.maximum(self._episodes[slots], self.cfg.explore_episodes)
 
     def row_factors(self, rows: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-transition Gaussian factors (mean, precision) [..., Z] of encoder rows [..., C].
+        """Per-transition Gaussian factors (mean, precision) [K, ..., Z] of encoder rows [K, ..., C].
 
         The posterior of a set is Σ precision · mean / Σ precision (product of Gaussians; without the
         bottleneck every precision is 1, which gives the deterministic encoder's average).
         """
-        belief = self.encoder.infer(rows.reshape(-1, 1, rows.shape[-1]))
+        belief = self.encoder.infer(rows.reshape(rows.shape[0], -1, 1, rows.shape[-1]))  # each row a set of one
         precision = belief.var.reciprocal() if self.cfg.encoder.information_bottleneck else torch.ones_like(belief.var)
         shape = (*rows.shape[:-1], self.latent_dim)
         return belief.mean.view(shape), precision.view(shape)
 
     # ---- losses ---------------------------------------------------------------------------------
     def keys(self, batch: TrainBatch) -> Tensor:
-        """The momentum encoder's posterior means [T, Z] of the second context draw (keys carry no gradient)."""
+        """The momentum encoder's posterior means [K, T, Z] of the second context draw (keys carry no gradient)."""
         assert batch.context_extra is not None, "CCM needs two context draws (DataSpec.num_context_draws=2)"
         with torch.no_grad():
             return self.key_encoder.infer(context_features(batch.context_extra, self.use_next_obs)).mean
 
     def contrastive_losses(self, z_anchor: Tensor, keys: Tensor) -> CCMContrastiveLosses:
-        """Positives: the two context draws of one task; negatives: the other tasks of the meta-batch."""
-        logits = self.score(z_anchor, keys)  # [T, T]
-        accuracy = (logits.argmax(-1) == torch.arange(len(logits), device=logits.device)).float().mean()
+        """Positives: the two context draws of one task; negatives: the other tasks of the seed's meta-batch.
+        z_anchor, keys [K, T, Z]."""
+        logits = self.score(z_anchor, keys)  # [K, T, T]
+        own = torch.arange(logits.shape[-1], device=logits.device)
+        accuracy = (logits.argmax(-1) == own).float().mean(-1)
         return CCMContrastiveLosses(self.cfg.contrastive_weight * info_nce(logits), accuracy)
 
     def prefix_latents(self, context_rows: Tensor, new_rows: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
         """Posterior means of the first k[t, b] context transitions of task t, without and with new row b.
 
-        context_rows [T, N, C], new_rows [T, B, C], k [T, B] in 0..N -> z_prev, z_new [T, B, Z]
+        context_rows [K, T, N, C], new_rows [K, T, B, C], k [K, T, B] in 0..N -> z_prev, z_new [K, T, B, Z]
         (z_prev is the prior mean 0 where k = 0).
         """
-        mean_c, prec_c = self.row_factors(context_rows)  # [T, N, Z]
-        mean_x, prec_x = self.row_factors(new_rows)  # [T, B, Z]
-        zero = torch.zeros_like(prec_c[:, :1])
-        prec_prefix = torch.cat([zero, prec_c.cumsum(1)], 1)  # [T, N+1, Z]: entry k sums the first k rows
-        wmean_prefix = torch.cat([zero, (prec_c * mean_c).cumsum(1)], 1)
-        index = k.unsqueeze(-1).expand(-1, -1, self.latent_dim)
-        prec_k, wmean_k = prec_prefix.gather(1, index), wmean_prefix.gather(1, index)  # [T, B, Z]
+        mean_c, prec_c = self.row_factors(context_rows)  # [K, T, N, Z]
+        mean_x, prec_x = self.row_factors(new_rows)  # [K, T, B, Z]
+        zero = torch.zeros_like(prec_c[..., :1, :])
+        prec_prefix = torch.cat([zero, prec_c.cumsum(-2)], -2)  # [K, T, N+1, Z]: entry k sums the first k rows
+        wmean_prefix = torch.cat([zero, (prec_c * mean_c).cumsum(-2)], -2)
+        index = k.unsqueeze(-1).expand(*k.shape, self.latent_dim)
+        prec_k, wmean_k = prec_prefix.gather(-2, index), wmean_prefix.gather(-2, index)  # [K, T, B, Z]
         z_prev = torch.where(prec_k > 0, wmean_k / prec_k.clamp_min(1e-12), 0.0)
         z_new = (wmean_k + prec_x * mean_x) / (prec_k + prec_x)
         return z_prev, z_new
@@ -241,28 +275,28 @@ class CCMAgent(PEARLAgent):
         The buffers keep only env rewards, so the official per-step reward of the exploration rollout
         is recomputed here: z_prev encodes the first k ~ U{0..N−1} context transitions of the task,
         z_new the same k plus the RL transition (`prefix_latents`); r_int is the information gain
-        against the key encoder's z of the meta-batch's tasks (``keys`` [T, Z]).
+        against the key encoder's z of the meta-batch's tasks (``keys`` [K, T, Z]); k is drawn per seed.
         """
-        t, n, b = batch.context.num_tasks, batch.context.size, batch.rl.size
-        k = torch.randint(0, n, (t, b), generator=self.generator, device=self.device)
+        (t, n), b = batch.context.obs.shape[-3:-1], batch.rl.obs.shape[-2]
+        k = randint(n, (t, b), self.generators, self.device)  # [K, T, B]
         # fp32 even under bf16 autocast (#10): r_int is a difference of two nearly equal cross-entropies
         # that bf16's 8-bit mantissa rounds to 0, and z_prev must match the fp32 one acting computes
         with torch.autocast(self.device.type, enabled=False):
             z_prev, z_new = self.prefix_latents(
                 context_features(batch.context, self.use_next_obs), context_features(batch.rl, self.use_next_obs), k
             )
-            r_int = information_gain(self.score, z_prev, z_new, keys.float())  # [T, B]
-        return IntrinsicReward(z_prev.flatten(0, 1), z_new.flatten(0, 1), r_int.reshape(-1, 1))
+            r_int = information_gain(self.score, z_prev, z_new, keys.float())  # [K, T, B]
+        return IntrinsicReward(z_prev.flatten(-3, -2), z_new.flatten(-3, -2), r_int.flatten(-2, -1).unsqueeze(-1))
 
     def exploration_q_loss(self, batch: TrainBatch, ir: IntrinsicReward) -> Tensor:
-        """Σ_j mean((Q_exp,j(s, a, z_prev) − y)²), y = scale·(r + λ r_int) + (1 − d)·γ·V̄_exp(s', z_new)."""
+        """Σ_j mean((Q_exp,j(s, a, z_prev) − y)²) per seed [K], y = scale·(r + λ r_int) + (1 − d)·γ·V̄_exp(s', z_new)."""
         sac, ex, rl = self.cfg.sac, self.explorer, batch.rl.flat()
-        q_pred = ex.qf(torch.cat([rl.obs, rl.act, ir.z_prev], -1))  # [2, T*B, 1]
+        q_pred = ex.qf(torch.cat([rl.obs, rl.act, ir.z_prev], -1))  # [K, 2, T*B, 1]
         with torch.no_grad():
             v_next = ex.target_vf(torch.cat([rl.next_obs, ir.z_new], -1))
             r_explore = rl.rew + self.cfg.intrinsic_weight * ir.r_int
             y = bellman_target(r_explore, rl.terminated, v_next, sac.reward_scale, sac.discount)
-        return (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+        return (q_pred - y.unsqueeze(-3)).pow(2).mean(dim=(-2, -1)).sum(-1)
 
     # ---- one gradient step ----------------------------------------------------------------------
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
@@ -273,7 +307,7 @@ class CCMAgent(PEARLAgent):
         ir = self.intrinsic_reward(batch, keys)  # with the parameters every other loss of this step sees
         # exploitation agent: PEARL's step, the encoder also trained by the contrastive loss
         critic, z = self.critic_losses(batch)
-        con = self.contrastive_losses(z[:: self.data_spec.batch_size], keys)  # one z per task, as critic's
+        con = self.contrastive_losses(z[:, :: self.data_spec.batch_size], keys)  # one z per task, as critic's
         if self.cfg.contrastive_updates == "always":
             self._step(("encoder", "qf", "score"), critic.q + critic.kl + con.nce)
         else:  # released code: after pre-training InfoNCE is only computed (logged), W stays fixed
@@ -301,9 +335,9 @@ class CCMAgent(PEARLAgent):
             "explore/loss/policy": actor_exp.policy,
             "explore/log_pi_mean": actor_exp.log_pi_mean,
             "explore/alpha": self.explorer.temperature.value,
-            "explore/intrinsic_reward": ir.r_int.mean(),
+            "explore/intrinsic_reward": ir.r_int.mean((-2, -1)),
         }
-        # on the device, as PEARL's; the phase is known on the host
+        # [K] on the device, as PEARL's; the phase is known on the host (the same for every seed)
         return {**{k: v.detach() for k, v in stats.items()}, "phase/pretrain": 0.0}
 
     def _pretrain_step(self, batch: TrainBatch) -> dict[str, Tensor | float]:
@@ -311,9 +345,9 @@ class CCMAgent(PEARLAgent):
         belief, z_task = self.encode(batch.context)
         con = self.contrastive_losses(z_task, self.keys(batch))
         kl = (
-            self.cfg.encoder.kl_weight / 10 * belief.kl_to_standard_normal().sum()
+            self.cfg.encoder.kl_weight / 10 * belief.kl_to_standard_normal().sum(-1)
             if self.cfg.encoder.information_bottleneck
-            else torch.zeros((), device=self.device)
+            else torch.zeros(self.num_seeds, device=self.device)
         )
         self._step(("encoder", "score"), con.nce + kl)
         soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
@@ -326,8 +360,8 @@ class CCMAgent(PEARLAgent):
 
     # ---- checkpointing --------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["nets"].update(key_encoder=self.key_encoder.state_dict(), score=self.score.state_dict())
+        state = super().state_dict()  # our networks(), the key encoder and W included
+        state["nets"] = {n: s for n, s in state["nets"].items() if not n.startswith("explorer.")}  # in its own state
         explorer = self.explorer.state_dict()
         del explorer["nets"]["encoder"]  # ours
         return {**state, "explorer": explorer, "num_updates": self.num_updates}

@@ -151,7 +151,8 @@ class RL2Agent:
         self._pending: tuple[Tensor, np.ndarray] | None = None
         self.recorder.reset(num_envs)
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
+        # one seed per agent: every slot draws while any is active, whatever ``active`` says
         with torch.no_grad():
             o = self._norm_obs(torch.as_tensor(obs, dtype=torch.float32, device=self.device))
             h = self.net.step(self.net.inputs(o, self.new_episode, self.prev_act, self.prev_rew), self.h)

@@ -18,10 +18,9 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from baselines.pearl import PEARLAgent, PEARLConfig
 from metacard.core.config import check
@@ -61,24 +60,26 @@ class SFCConfig(PEARLConfig):
 
 @dataclass(frozen=True)
 class SFCFeatureLosses:
+    # every field is per seed [K]
     r: Tensor  # L_r = mean(½ (r − φ(s, a, s')ᵀ w(z))²): trains φ, w and (via w(z)) the encoder
     psi: Tensor  # L_ψ = mean_{B, D}((ψ(s, a, z) − y)²), y = φ + (1 − d) γ ψ̄(s', a', z̄): trains ψ and the encoder
     encoder: Tensor  # KL + T·B·(β_r L_r + β_ψ L_ψ) (+ the Q loss with critic_trains_encoder)
 
 
 def reward_regression_loss(phi: Tensor, w: Tensor, rew: Tensor) -> Tensor:
-    """L_r = mean(½ (r − φᵀw)²); phi, w [B, D], rew [B, 1]."""
-    return 0.5 * (rew - (phi * w).sum(-1, keepdim=True)).pow(2).mean()
+    """L_r = mean(½ (r − φᵀw)²) per seed [(K,)]; phi, w [(K,) B, D], rew [(K,) B, 1]."""
+    return 0.5 * (rew - (phi * w).sum(-1, keepdim=True)).pow(2).mean((-2, -1))
 
 
 def sf_td_target(phi: Tensor, terminated: Tensor, psi_next: Tensor, discount: float) -> Tensor:
-    """y = φ(s, a, s') + (1 − d) γ ψ̄(s', a', z̄) [B, D]: the Bellman target with φ as the (unscaled) reward."""
+    """y = φ(s, a, s') + (1 − d) γ ψ̄(s', a', z̄) [(K,) B, D]: the Bellman target with φ as the (unscaled) reward."""
     return bellman_target(phi, terminated, psi_next, 1.0, discount)
 
 
 def sf_td_loss(psi: Tensor, target: Tensor) -> Tensor:
-    """L_ψ = mean over transitions and features of (ψ − y)²; psi, target [B, D] (target carries no gradient)."""
-    return (psi - target).pow(2).mean()
+    """L_ψ = mean over transitions and features of (ψ − y)² per seed [(K,)]; psi, target [(K,) B, D] (target
+    carries no gradient)."""
+    return (psi - target).pow(2).mean((-2, -1))
 
 
 class SFCAgent(PEARLAgent):
@@ -92,23 +93,32 @@ class SFCAgent(PEARLAgent):
         self.w = self.on_device(MLP(z, h, d, last_init=product_init))
         self.psi = self.on_device(MLP(obs_dim + act_dim + z, h, d))
         self.target_psi = copy.deepcopy(self.psi).requires_grad_(False)
-        self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=cfg.net.lr) for n in SF_NETS})
+        self.build_optimizers()
+
+    def networks(self) -> dict[str, nn.Module]:
+        return {**super().networks(), **{n: getattr(self, n) for n in (*SF_NETS, "target_psi")}}
+
+    def build_optimizers(self) -> None:
+        super().build_optimizers()
+        if hasattr(self, "target_psi"):  # PEARL's __init__ builds its optimisers before the SF networks exist
+            lr = self.cfg.net.lr
+            self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=lr) for n in SF_NETS})
 
     def feature_losses(self, batch: TrainBatch, z: Tensor, q_loss: Tensor, kl: Tensor) -> SFCFeatureLosses:
-        """L_r, L_ψ and the encoder loss, on the z per RL transition [T*B, Z] that PEARL's critic used."""
+        """L_r, L_ψ and the encoder loss [K], on the z per RL transition [K, T*B, Z] that PEARL's critic used."""
         cfg = self.cfg
-        rl = batch.rl.flat()  # [T*B, *]
+        rl = batch.rl.flat()  # [K, T*B, *]
         z_bar = z.detach()
-        phi = self.phi(torch.cat([rl.obs, rl.act, rl.next_obs], -1))  # [T*B, D]
+        phi = self.phi(torch.cat([rl.obs, rl.act, rl.next_obs], -1))  # [K, T*B, D]
         l_r = reward_regression_loss(phi, self.w(z), rl.rew)
         with torch.no_grad():  # ψ of the current policy: a' ~ π(s', z̄), cumulant φ without gradient
-            a_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generator=self.generator).action
+            a_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generators=self.generators).action
             psi_next = self.target_psi(torch.cat([rl.next_obs, a_next, z_bar], -1))
             y = sf_td_target(phi, rl.terminated, psi_next, cfg.sac.discount)
         l_psi = sf_td_loss(self.psi(torch.cat([rl.obs, rl.act, z], -1)), y)  # z kept: the SF error trains q(z|c)
         # Summed over the T·B transitions, as PEARL's KL is summed over tasks (an ELBO's scale: with
         # means, the KL alone shapes q(z|c) and the posterior collapses to the prior)
-        encoder = kl + len(rl.obs) * (cfg.reward_weight * l_r + cfg.sf_weight * l_psi)
+        encoder = kl + rl.obs.shape[-2] * (cfg.reward_weight * l_r + cfg.sf_weight * l_psi)
         if cfg.critic_trains_encoder:
             encoder = encoder + q_loss
         return SFCFeatureLosses(l_r, l_psi, encoder)
@@ -138,19 +148,15 @@ class SFCAgent(PEARLAgent):
         return {k: v.detach() for k, v in stats.items()}  # on the device, as PEARL's
 
     def _step_routes(self, routes: dict[tuple[str, ...], Tensor]) -> None:
-        """Backward each loss into its networks only (gradients accumulate per network), then step them all."""
+        """Backward each per-seed loss [K] into its networks only (gradients accumulate per network), then step
+        them all; each loss is summed over seeds, which gives every seed its own gradient."""
         names = [n for group in routes for n in group]
         for n in names:
             self.optimizers[n].zero_grad()
         for group, loss in routes.items():
-            loss.backward(inputs=[p for n in group for p in getattr(self, n).parameters()], retain_graph=True)
+            loss.sum().backward(inputs=[p for n in group for p in getattr(self, n).parameters()], retain_graph=True)
         for n in names:
             self.optimizers[n].step()
-
-    def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["nets"].update({n: getattr(self, n).state_dict() for n in (*SF_NETS, "target_psi")})
-        return state
 
 
 METHOD = MethodSpec(

@@ -193,7 +193,7 @@ class RewardDecoder(nn.Module):
 
     def forward(self, m: Tensor, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
         x = [F.relu(self.next_state_embed(next_obs)), F.relu(self.action_embed(act)), F.relu(self.state_embed(obs))]
-        return self.net(torch.cat([m, *x], -1)).squeeze(-1)
+        return self.net(torch.cat([m, *x], -1)[None])[0].squeeze(-1)  # [None]: one seed of the MLP's seed axis
 
 
 class StateDecoder(nn.Module):
@@ -206,7 +206,8 @@ class StateDecoder(nn.Module):
         self.net = MLP(cfg.latent_dim + cfg.state_embed + cfg.action_embed, cfg.state_decoder_hidden, obs_dim)
 
     def forward(self, m: Tensor, obs: Tensor, act: Tensor) -> Tensor:
-        return self.net(torch.cat([m, F.relu(self.state_embed(obs)), F.relu(self.action_embed(act))], -1))
+        x = torch.cat([m, F.relu(self.state_embed(obs)), F.relu(self.action_embed(act))], -1)
+        return self.net(x[None])[0]  # [None]: one seed of the MLP's seed axis (on-policy methods train one seed)
 
 
 class BeliefPolicy(nn.Module):
@@ -450,7 +451,8 @@ class VariBADAgent:
         self._pending: np.ndarray | None = None
         self.recorder.reset(num_envs)
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
+        # one seed per agent: every slot draws while any is active, whatever ``active`` says
         with torch.no_grad():
             o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             mean, log_std, _ = self.policy(*self.policy_inputs(o, self.mu, self.logvar))

@@ -5,6 +5,7 @@ and the time of one PPO ``learn`` of the on-policy methods (issue #10).
     python bench/grad_steps.py --device cuda --precision bf16 --budgets paper
     python bench/grad_steps.py --methods pearl metacard --budgets small --steps 50 --threads 2
     python bench/grad_steps.py --quick                           # a few steps each: a check, not a figure
+    python bench/grad_steps.py --methods pearl metacard --seeds 3  # 3 seeds in one batched agent (issue #11)
 
 SAC family (pearl, metacard, sfc, ccm; also sac and oracle when named): each method is built as a run
 builds it (``resolve(method, env, budget=...)``, then ``METHOD.build`` with the training generator on
@@ -14,7 +15,9 @@ process in interleaved rounds (machine load hits both alike): a PEARL-shaped SAC
 here in plain torch, with the method's widths, latent size and batch shapes. ``ratio`` is the time
 per step of the method over the reference's (process-CPU time on the CPU, wall time on CUDA), ``x
 pearl`` over PEARL's at the same budget. CCM is timed past its contrastive pre-training
-(``pretrain_steps=0``): its RL update is the steady state.
+(``pretrain_steps=0``): its RL update is the steady state. With ``--seeds K`` the method trains K
+seeds in one batched agent (`MethodSpec.build_seeds`) and its rates are per seed (K updates of one
+seed each per call), against the one-seed reference; bench/seed_batch.py sweeps K.
 
 On-policy (rl2, varibad, fp32 only): one ``learn(trials, num_epochs, num_minibatches)`` on a random
 `TrialBatch` of the budget's shapes (``schedule.num_tasks`` trials of ``episodes_per_trial``
@@ -251,6 +254,8 @@ class Timer:
     wall: float = 0.0
     cpu: float = 0.0
     steps: int = 0
+    seeds_per_step: int = 1
+    """Seeds one timed call updates: rates are per seed (one seed's gradient steps per second)."""
 
     def time(self, step: Callable[[int], object], steps: int, device: torch.device) -> None:
         _sync(device)
@@ -260,7 +265,7 @@ class Timer:
         _sync(device)
         self.wall += time.perf_counter() - wall
         self.cpu += time.process_time() - cpu
-        self.steps += steps
+        self.steps += steps * self.seeds_per_step
 
     @property
     def wall_rate(self) -> float:
@@ -309,12 +314,13 @@ def bench_sac(
     steps: int,
     warmup: int,
     rounds: int,
+    seeds: int = 1,
 ) -> SACResult:
     overrides = {"algo.pretrain_steps": 0} if method == "ccm" else {}
     cfg = resolve(method, env, budget=budget, overrides=overrides, precision=precision)
     obs_dim, act_dim = dims(env, cfg.suite)
+    agent = get_method(method).build_seeds(cfg.algo, obs_dim, act_dim, range(seeds), device)
     seed_torch_init(0)
-    agent = get_method(method).build(cfg.algo, obs_dim, act_dim, torch_stream(0, "train", device))
     reference = ReferenceSAC(reference_sizes(cfg.algo, obs_dim, act_dim), device, torch_stream(0, "reference", device))
     spec, gen = agent.data_spec, torch_stream(0, "bench_batches", device)
 
@@ -324,8 +330,8 @@ def bench_sac(
         extra = random_transitions(t, spec.context_size, o, a, device, gen)
         return ctx, random_transitions(t, spec.batch_size, o, a, device, gen), extra
 
-    draws = [draw() for _ in range(2)]  # two batches in turn: no step sees the same numbers twice in a row
-    batches = [
+    draws = [draw() for _ in range(2 * seeds)]  # two batches in turn: no step sees the same numbers twice in a row
+    one_seed = [
         TrainBatch(
             torch.arange(spec.meta_batch, device=device),
             TransitionBatch(**ctx),
@@ -334,6 +340,7 @@ def bench_sac(
         )
         for ctx, rl, extra in draws
     ]
+    batches = [TrainBatch.stack(one_seed[i::2]) for i in range(2)]  # [K, ...]: each seed its own data
 
     def method_step(i: int) -> object:
         with autocast(device, precision):
@@ -347,7 +354,7 @@ def bench_sac(
     for i in range(warmup):
         method_step(i)
         reference_step(i)
-    timers = Timer(), Timer()
+    timers = Timer(seeds_per_step=seeds), Timer()
     per_round = max(1, steps // rounds)
     for _ in range(rounds):  # interleaved, so a load change on a shared machine hits both
         timers[0].time(method_step, per_round, device)
@@ -440,6 +447,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--learn-calls", type=int, default=None, help="timed on-policy learn calls (default 3)")
     parser.add_argument("--quick", action="store_true", help="a few steps each (a check that runs, not a figure)")
+    parser.add_argument("--seeds", type=int, default=1, help="SAC family: seeds trained together in one agent")
     args = parser.parse_args(argv)
     try:
         device = resolve_device(args.device)
@@ -469,7 +477,7 @@ def main(argv: list[str] | None = None) -> None:
         pearl = None
         for method in sac_methods:
             try:
-                r = bench_sac(method, args.env, budget, dims, device, args.precision, steps, warmup, rounds)
+                r = bench_sac(method, args.env, budget, dims, device, args.precision, steps, warmup, rounds, args.seeds)
             except Exception as e:
                 failed(method, budget, e)
                 continue

@@ -38,10 +38,14 @@ def main() -> None:
         agents[every] = get_method("metacard").build(cfg.algo, args.obs_dim, args.act_dim, torch.Generator())
     spec, rng = agents[args.every[0]].data_spec, np.random.default_rng(0)
     batches = [
-        TrainBatch(
-            np.arange(spec.meta_batch),
-            random_batch(rng, spec.meta_batch, spec.context_size, args.obs_dim, args.act_dim),
-            random_batch(rng, spec.meta_batch, spec.batch_size, args.obs_dim, args.act_dim),
+        TrainBatch.stack(  # one seed: the seed axis K = 1
+            [
+                TrainBatch(
+                    torch.arange(spec.meta_batch),
+                    random_batch(rng, spec.meta_batch, spec.context_size, args.obs_dim, args.act_dim),
+                    random_batch(rng, spec.meta_batch, spec.batch_size, args.obs_dim, args.act_dim),
+                )
+            ]
         )
         for _ in range(2)
     ]

@@ -38,7 +38,7 @@ def bench(method: str, env: str, slots: int, budget: str, iterations: int) -> No
     seed_torch_init(0)
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train"))
     probe.close()
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer([cfg], [suite], agent)
     collect_s, update_s, steps = 0.0, 0.0, 0
     for _ in range(iterations):
         t0 = time.perf_counter()

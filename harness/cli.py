@@ -155,7 +155,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--method", required=True, help=texts["method"])
     r.add_argument("--env", required=True, help=texts["env"])
-    r.add_argument("--seed", type=int, default=0, help="root seed of every random stream")
+    which = r.add_mutually_exclusive_group()
+    which.add_argument("--seed", type=int, default=0, help="root seed of every random stream")
+    which.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="train these seeds together in one process as one batched agent, each its own MLflow run,"
+        " config hash and checkpoint (SAC-family methods; docs/seeds.md)",
+    )
     r.add_argument("--budget", default="smoke", help=texts["budget"])
     r.add_argument("--variant", default="default", help=f"a variant of the method ({texts['variant']})")
     r.add_argument(
@@ -322,7 +332,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "study":
         return _study(args)
     from harness.config import resolve
-    from harness.run import RunOptions, run
+    from harness.registry import get_method
+    from harness.run import RunOptions, run_seeds
 
     overrides: dict[str, Any] = {}
     if args.preset:
@@ -330,20 +341,28 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         overrides = load_preset(args.preset, args.presets_dir, method=args.method)
     overrides.update(_parse_set(args.set))
-    cfg = resolve(args.method, args.env, args.seed, args.budget, args.variant, overrides, args.threads, args.precision)
-    if args.print_config:
-        print(config_document(cfg))
-        return 0
-    if args.dry_run:
-        print(_dry_run(cfg))
+    seeds = args.seeds if args.seeds is not None else [args.seed]
+    cfgs = [
+        resolve(args.method, args.env, seed, args.budget, args.variant, overrides, args.threads, args.precision)
+        for seed in seeds
+    ]
+    if len(cfgs) > 1 and get_method(args.method).family != "off-policy":
+        raise ValueError(f"--seeds trains SAC-family methods only; run {args.method} once per --seed")
+    if args.print_config or args.dry_run:
+        for cfg in cfgs:
+            print(config_document(cfg) if args.print_config else _dry_run(cfg))
         return 0
     opts = RunOptions(uri, args.experiment, args.checkpoint_dir, args.fresh, _progress(args), device=args.device)
-    out = run(cfg, opts)
-    if out.status == "reused":
-        print(f"already finished: MLflow run {out.run_id} (same config hash {cfg.config_hash}); --fresh reruns it")
-    else:
+    for cfg, out in zip(cfgs, run_seeds(cfgs, opts), strict=True):
+        prefix = "" if len(cfgs) == 1 else f"seed {cfg.seed}: "
+        if out.status == "reused":
+            print(
+                f"{prefix}already finished: MLflow run {out.run_id} (same config hash {cfg.config_hash});"
+                " --fresh reruns it"
+            )
+            continue
         summary = {k: v for k, v in out.metrics.items() if k.startswith("eval/") and "episode" not in k}
-        print(f"finished: MLflow run {out.run_id} in {opts.tracking_uri}")
+        print(f"{prefix}finished: MLflow run {out.run_id} in {opts.tracking_uri}")
         for k, v in sorted(summary.items()):
             print(f"  {k} = {v:.4f}")
         hint = verdict(out.metrics)

@@ -3,11 +3,14 @@
 This is the only code that steps environments for training or evaluation. The caller
 decides how z changes between episodes (``between_episodes``): PEARL's training schedule
 conditions on the encoder buffer, the meta-test protocol on the online context.
+
+With K seeds in one agent (issue #11) the slots are seed-major (K groups of E) and each group
+resets its environments from its own seed's generator, so every slot runs as in a lone run.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,7 +49,7 @@ class Rollout:
 def rollout(
     vec: VecMetaEnv,
     agent: MetaAgent,
-    rng: np.random.Generator,
+    rng: np.random.Generator | Sequence[np.random.Generator],
     *,
     num_slots: int,
     deterministic: bool,
@@ -56,11 +59,15 @@ def rollout(
 ) -> Rollout:
     """Run whole episodes in slots 0..num_slots-1 until each has ``min_steps`` steps or ``num_episodes`` episodes.
 
-    The agent must have been ``reset`` for these slots; episodes are never cut short.
+    The agent must have been ``reset`` for these slots; episodes are never cut short. ``rng`` gives the
+    environments' reset seeds: one generator, or one per seed for seed-major slots.
     """
     if (min_steps is None) == (num_episodes is None):
         raise ValueError("give exactly one of min_steps and num_episodes")
     e = num_slots
+    rngs = [rng] if isinstance(rng, np.random.Generator) else list(rng)
+    per_seed = e // len(rngs)
+    slot_rng = [rngs[s // per_seed] for s in range(e)]
     steps_taken: list[tuple[np.ndarray, ...]] = []  # per env step, all slots: (obs, act, rew, next_obs, term, active)
     episodes: list[list[Episode]] = [[] for _ in range(e)]
     active = np.ones(e, bool)
@@ -69,9 +76,9 @@ def rollout(
     ep_success = np.zeros(e, bool)
     ep_len = np.zeros(e, np.int64)
     ep_diag: list[dict[str, list[float]]] = [{} for _ in range(e)]
-    obs = np.stack([vec.reset(s, int(rng.integers(2**31))) for s in range(e)])
+    obs = np.stack([vec.reset(s, int(slot_rng[s].integers(2**31))) for s in range(e)])
     while active.any():
-        act = agent.act(obs, deterministic)
+        act = agent.act(obs, deterministic, active)
         out = vec.step(act, np.pad(active, (0, vec.num_envs - e)))
         nxt, rew, term = out.next_obs[:e], out.rew[:e], out.terminated[:e]
         agent.observe(obs, act, rew, nxt, active)
@@ -95,7 +102,7 @@ def rollout(
             if finished:
                 active[s] = False
             else:
-                obs[s] = vec.reset(s, int(rng.integers(2**31)))
+                obs[s] = vec.reset(s, int(slot_rng[s].integers(2**31)))
                 restart.append(s)
         if restart and between_episodes is not None:
             slots = np.asarray(restart)

@@ -17,7 +17,7 @@ the torch streams live there, and ``learn``'s statistics are fetched in one devi
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -79,10 +79,20 @@ def trials_from_rollout(out: Rollout, raw_actions: list[np.ndarray], device: tor
 class OnPolicyTrainer:
     """Owns the env slots, the random streams and the counters of one run; checkpointable.
 
-    Implements `harness.trainer.Trainer`. The agent must implement `OnPolicyAgent`.
+    Implements `harness.trainer.Trainer` for one seed: the recurrent agents have no seed axis yet
+    (issue #11), so several seeds of RL² or variBAD run as separate processes.
+    The agent must implement `OnPolicyAgent`.
     """
 
-    def __init__(self, cfg: RunConfig, suite: TaskSuite, agent: OnPolicyAgent) -> None:
+    num_seeds = 1
+
+    def __init__(self, cfgs: Sequence[RunConfig], suites: Sequence[TaskSuite], agent: OnPolicyAgent) -> None:
+        if len(cfgs) != 1 or len(suites) != 1:
+            raise ValueError(
+                f"{cfgs[0].method} trains one seed per process (the on-policy methods have no seed axis yet);"
+                f" got {len(cfgs)} seeds: run them one by one"
+            )
+        cfg, suite = cfgs[0], suites[0]
         if not isinstance(cfg.schedule, OnPolicySchedule):
             raise ValueError(f"the on-policy loop needs an OnPolicySchedule, got {type(cfg.schedule).__name__}")
         if not isinstance(agent, OnPolicyAgent):
@@ -128,7 +138,8 @@ class OnPolicyTrainer:
             self.agent, self.vec, self.suite, self.cfg.protocol, self.rngs["eval"], self.generators["eval_act"]
         )
 
-    def run_iteration(self, clock: Callable[[], float]) -> IterationLog:
+    def run_iteration(self, clock: Callable[[], float]) -> list[IterationLog]:
+        """One iteration; a list of one `IterationLog`, as `harness.trainer.Trainer` asks."""
         sch = self.cfg.schedule
         t0 = clock()
         steps0 = self.env_steps
@@ -153,9 +164,16 @@ class OnPolicyTrainer:
                 "progress/iteration": float(self.iteration),
             }
         )
-        return IterationLog(self.iteration, self.env_steps, metrics, evals)
+        return [IterationLog(self.iteration, self.env_steps, metrics, evals)]
 
     # ---- checkpointing ----------------------------------------------------------------------
+    def state_dicts(self) -> list[dict[str, Any]]:
+        return [self.state_dict()]
+
+    def load_state_dicts(self, states: Sequence[dict[str, Any]]) -> None:
+        (state,) = states
+        self.load_state_dict(state)
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "iteration": self.iteration,

@@ -9,6 +9,7 @@ from the prior (oyster's ``num_exp_traj_eval``). Repeated ``num_trials`` times f
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,14 +91,29 @@ def evaluate(
 ) -> EvalResult:
     """Run the protocol on ``tasks`` (at most ``vec.num_envs`` at a time) with the eval streams given;
     ``has_success``: whether their suite defines success (else ``success_rate`` is None)."""
-    returns, successes, latents, index, features = [], [], [], [], []
-    scored_diagnostics: dict[str, list[float]] = {}
+    return evaluate_seeds(agent, vec, [tasks], protocol, [rng], [generator], has_success)[0]
+
+
+def evaluate_seeds(
+    agent: MetaAgent,
+    vec: VecMetaEnv,
+    tasks: Sequence[list[Task]],
+    protocol: ProtocolConfig,
+    rngs: Sequence[np.random.Generator],
+    generators: Sequence[torch.Generator],
+    has_success: bool = True,
+) -> list[EvalResult]:
+    """`evaluate` for each of an agent's K seeds at once, seed k on ``tasks[k]`` (as many per seed) with its
+    own streams: K × chunk slots in one rollout, seed-major; one result per seed."""
+    k_seeds, per_seed = len(tasks), vec.num_envs // len(tasks)
+    acc = [_Accumulator() for _ in range(k_seeds)]
     for _ in range(protocol.num_trials):
-        for start in range(0, len(tasks), vec.num_envs):
-            chunk = tasks[start : start + vec.num_envs]
-            vec.set_tasks(chunk)
-            agent.reset(len(chunk), generator)
-            latent = np.full((len(chunk), agent.latent_dim), np.nan, np.float32)
+        for start in range(0, len(tasks[0]), per_seed):
+            chunks = [t[start : start + per_seed] for t in tasks]
+            e = len(chunks[0])
+            vec.set_tasks([task for chunk in chunks for task in chunk])
+            agent.reset(k_seeds * e, generators[0] if k_seeds == 1 else list(generators))
+            latent = np.full((k_seeds * e, agent.latent_dim), np.nan, np.float32)
 
             def between(slots: np.ndarray, done: np.ndarray, latent: np.ndarray = latent) -> None:
                 infer = done >= protocol.num_prior_episodes
@@ -110,36 +126,63 @@ def evaluate(
             out = rollout(
                 vec,
                 agent,
-                rng,
-                num_slots=len(chunk),
+                rngs,
+                num_slots=k_seeds * e,
                 deterministic=protocol.deterministic,
                 num_episodes=protocol.episodes_per_trial,
                 between_episodes=between,
             )
-            returns.append([[ep.ret for ep in eps] for eps in out.episodes])
-            successes.append([[ep.success for ep in eps] for eps in out.episodes])
-            for eps in out.episodes:
-                for ep in eps[protocol.num_exploration_episodes :]:
-                    for name, value in ep.diagnostics.items():
-                        scored_diagnostics.setdefault(name, []).append(value)
             unset = np.isnan(latent).any(axis=1)  # no exploration episodes: the belief after the trial
             latent[unset] = agent.belief_mean()[unset]
-            latents.append(latent)
-            index.extend(t.index for t in chunk)
-            n_explore = protocol.num_exploration_episodes
-            features += [context_features(t, e, n_explore) for t, e in zip(out.transitions, out.episodes, strict=True)]
-    ret = np.concatenate([np.asarray(r, float) for r in returns])  # [tasks * trials, episodes]
-    suc = np.concatenate([np.asarray(s, float) for s in successes])
-    scored = slice(protocol.num_exploration_episodes, None)
-    return EvalResult(
-        success_rate=float(suc[:, scored].mean()) if has_success else None,
-        ret=float(ret[:, scored].mean()),
-        returns_by_episode=ret.mean(axis=0),
-        latents=np.concatenate(latents),
-        task_index=np.asarray(index),
-        diagnostics={name: float(np.mean(v)) for name, v in scored_diagnostics.items()},
-        context_features=np.stack(features),
-    )
+            for k, chunk in enumerate(chunks):
+                mine = slice(k * e, (k + 1) * e)
+                acc[k].add(out.transitions[mine], out.episodes[mine], latent[mine], chunk, protocol)
+    return [a.result(protocol, has_success) for a in acc]
+
+
+@dataclass
+class _Accumulator:
+    """One seed's scored episodes, latents and context features across chunks and trials."""
+
+    returns: list = field(default_factory=list)
+    successes: list = field(default_factory=list)
+    latents: list = field(default_factory=list)
+    index: list = field(default_factory=list)
+    features: list = field(default_factory=list)
+    scored_diagnostics: dict[str, list[float]] = field(default_factory=dict)
+
+    def add(
+        self,
+        transitions: list,
+        episodes: list[list[Episode]],
+        latent: np.ndarray,
+        chunk: list[Task],
+        protocol: ProtocolConfig,
+    ) -> None:
+        self.returns.append([[ep.ret for ep in eps] for eps in episodes])
+        self.successes.append([[ep.success for ep in eps] for eps in episodes])
+        for eps in episodes:
+            for ep in eps[protocol.num_exploration_episodes :]:
+                for name, value in ep.diagnostics.items():
+                    self.scored_diagnostics.setdefault(name, []).append(value)
+        self.latents.append(latent)
+        self.index.extend(t.index for t in chunk)
+        n_explore = protocol.num_exploration_episodes
+        self.features += [context_features(t, e, n_explore) for t, e in zip(transitions, episodes, strict=True)]
+
+    def result(self, protocol: ProtocolConfig, has_success: bool) -> EvalResult:
+        ret = np.concatenate([np.asarray(r, float) for r in self.returns])  # [tasks * trials, episodes]
+        suc = np.concatenate([np.asarray(s, float) for s in self.successes])
+        scored = slice(protocol.num_exploration_episodes, None)
+        return EvalResult(
+            success_rate=float(suc[:, scored].mean()) if has_success else None,
+            ret=float(ret[:, scored].mean()),
+            returns_by_episode=ret.mean(axis=0),
+            latents=np.concatenate(self.latents),
+            task_index=np.asarray(self.index),
+            diagnostics={name: float(np.mean(v)) for name, v in self.scored_diagnostics.items()},
+            context_features=np.stack(self.features),
+        )
 
 
 def eval_tasks(tasks_train: list[Task], tasks_test: list[Task], protocol: ProtocolConfig, split: str) -> list[Task]:
@@ -158,18 +201,31 @@ def evaluate_splits(
     generator: torch.Generator,
 ) -> dict[str, EvalResult]:
     """`evaluate` on the train subset and the test tasks, as every trainer reports them."""
-    return {
-        split: evaluate(
+    return evaluate_seed_splits(agent, vec, [suite], protocol, [rng], [generator])[0]
+
+
+def evaluate_seed_splits(
+    agent: MetaAgent,
+    vec: VecMetaEnv,
+    suites: Sequence[TaskSuite],
+    protocol: ProtocolConfig,
+    rngs: Sequence[np.random.Generator],
+    generators: Sequence[torch.Generator],
+) -> list[dict[str, EvalResult]]:
+    """`evaluate_splits` for each seed of an agent, seed k on ``suites[k]``'s tasks: one dict per seed."""
+    per_split = {
+        split: evaluate_seeds(
             agent,
             vec,
-            eval_tasks(suite.train_tasks, suite.test_tasks, protocol, split),
+            [eval_tasks(s.train_tasks, s.test_tasks, protocol, split) for s in suites],
             protocol,
-            rng,
-            generator,
-            suite.has_success,
+            rngs,
+            generators,
+            suites[0].has_success,
         )
         for split in ("train", "test")
     }
+    return [{split: results[k] for split, results in per_split.items()} for k in range(len(suites))]
 
 
 def eval_metrics(evals: dict[str, EvalResult]) -> dict[str, float]:

@@ -12,13 +12,14 @@ then resumed. Runs the harness ends early carry the reason in tag ``harness.end_
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,7 +55,8 @@ class RunOptions:
     tags: Mapping[str, str] = field(default_factory=dict)
     """Extra MLflow tags, e.g. ``{"mlflow.parentRunId": ...}`` to nest the run under a study's parent run."""
     on_iteration: Callable[[IterationLog], None] | None = None
-    """Called after every logged iteration (Optuna reports and prunes here; raising stops the run as FAILED)."""
+    """Called after every logged iteration of every seed (Optuna reports and prunes here; raising stops the
+    run as FAILED)."""
     wait_for_lock: bool = False
     """If another process runs this config, wait for it to end (then reuse or resume) instead of refusing."""
     device: str = "cpu"
@@ -115,16 +117,55 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     is held for the whole run; a second identical command raises `RunBusyError` without touching
     anything, unless ``opts.wait_for_lock``.
     """
+    return run_seeds([cfg], opts)[0]
+
+
+def run_seeds(cfgs: Sequence[RunConfig], opts: RunOptions) -> list[RunOutcome]:
+    """`run` for configs that differ only in their seed, trained together in one process (issue #11).
+
+    Every seed is its own MLflow run, config hash, checkpoint and lock, exactly as if run alone; seeds
+    with a FINISHED run are reused and not trained; the others train as one batched agent (K seeds),
+    in groups by the iteration their checkpoints resume from (seeds killed together resume together).
+    Outcomes are in the order of ``cfgs``.
+    """
+    _check_batchable(cfgs)
     device = resolve_device(opts.device)  # an unavailable device fails here, before the store is touched
+    cfg = cfgs[0]
     torch.set_num_threads(cfg.threads)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
     else:  # CUDA: same seed, close numbers; bit-identity would cost cuBLAS workspaces and slow scatter kernels
         torch.use_deterministic_algorithms(False)
     configure_matmul(device, cfg.precision)
-    tracker = Tracker(opts.tracking_uri, opts.experiment)
-    if not opts.fresh and (done := tracker.find_finished(cfg.config_hash)):
-        return RunOutcome(done, "reused", {})
+    trackers = [Tracker(opts.tracking_uri, opts.experiment) for _ in cfgs]
+    outcomes: dict[int, RunOutcome] = {}
+    for i, (c, tracker) in enumerate(zip(cfgs, trackers, strict=True)):
+        if not opts.fresh and (done := tracker.find_finished(c.config_hash)):
+            outcomes[i] = RunOutcome(done, "reused", {})
+    todo = [i for i in range(len(cfgs)) if i not in outcomes]
+    locks: list[FileLock] = []
+    try:
+        for i in todo:
+            locks.append(_lock(cfgs[i], opts))
+        outcomes.update(_run_locked([cfgs[i] for i in todo], todo, opts, [trackers[i] for i in todo], device))
+    finally:
+        for lock in locks:
+            lock.release()
+    return [outcomes[i] for i in range(len(cfgs))]
+
+
+def _check_batchable(cfgs: Sequence[RunConfig]) -> None:
+    if not cfgs:
+        raise ValueError("no seeds to run")
+    seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"each seed once: got {seeds}")
+    same = {to_json(dataclasses.replace(c, seed=cfgs[0].seed)) for c in cfgs}
+    if len(same) != 1:
+        raise ValueError("seeds trained together must share every config value but the seed")
+
+
+def _lock(cfg: RunConfig, opts: RunOptions) -> FileLock:
     folder = run_folder(cfg, opts)
     lock = FileLock(folder / LOCK_NAME)
     try:
@@ -136,67 +177,109 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
         ) from None
     except OSError as e:
         raise CheckpointError(f"cannot lock the run in checkpoint folder {folder}: {e.strerror or e}") from None
-    try:
-        return _run_locked(cfg, opts, tracker, folder / checkpoint.FILE_NAME, device)
-    finally:
-        lock.release()
+    return lock
 
 
 def _run_locked(
-    cfg: RunConfig, opts: RunOptions, tracker: Tracker, ckpt_path: Path, device: torch.device
-) -> RunOutcome:
-    # re-checked under the lock: the process that held it may just have finished this config
-    if not opts.fresh and (done := tracker.find_finished(cfg.config_hash)):
-        return RunOutcome(done, "reused", {})
-    found = None if opts.fresh or not ckpt_path.exists() else _checked_checkpoint(cfg, tracker, ckpt_path)
-    if isinstance(found, str):
-        return RunOutcome(found, "reused", {})
+    cfgs: list[RunConfig], index: list[int], opts: RunOptions, trackers: list[Tracker], device: torch.device
+) -> dict[int, RunOutcome]:
+    """Train the seeds whose locks we hold: every refusal (a foreign checkpoint, another experiment) happens
+    for all seeds before any is changed; then one batch per resume iteration."""
+    outcomes: dict[int, RunOutcome] = {}
+    found: dict[int, tuple[checkpoint.Meta, dict[str, Any]] | None] = {}
+    for i, c, tracker in zip(index, cfgs, trackers, strict=True):
+        # re-checked under the lock: the process that held it may just have finished this config
+        if not opts.fresh and (done := tracker.find_finished(c.config_hash)):
+            outcomes[i] = RunOutcome(done, "reused", {})
+            continue
+        path = run_folder(c, opts) / checkpoint.FILE_NAME
+        got = None if opts.fresh or not path.exists() else _checked_checkpoint(c, tracker, path)
+        if isinstance(got, str):
+            outcomes[i] = RunOutcome(got, "reused", {})
+        else:
+            found[i] = got
+    groups: dict[int, list[int]] = {}
+    for i, got in found.items():
+        groups.setdefault(0 if got is None else got[0].iteration, []).append(i)
+    by_index = dict(zip(index, zip(cfgs, trackers, strict=True), strict=True))
+    for _, members in sorted(groups.items()):
+        batch = [(i, *by_index[i], found[i]) for i in members]
+        outcomes.update(_train_batch(batch, opts, device))
+    return outcomes
 
+
+def _train_batch(
+    batch: list[tuple[int, RunConfig, Tracker, tuple[checkpoint.Meta, dict[str, Any]] | None]],
+    opts: RunOptions,
+    device: torch.device,
+) -> dict[int, RunOutcome]:
+    """Build one agent for the batch's seeds, resume or start each seed's MLflow run, train all together."""
+    cfgs = [c for _, c, _, _ in batch]
+    trackers = [t for _, _, t, _ in batch]
+    paths = [run_folder(c, opts) / checkpoint.FILE_NAME for c in cfgs]
+    cfg = cfgs[0]
     if opts.progress:  # building an ML1 suite, its env workers and the agent takes ~10-25 s before the first bar
         label = SUITE_LABELS[suite_kind(cfg.env)]
-        print(f"harness: building {cfg.env} ({label}) and the {cfg.method} agent …", file=sys.stderr, flush=True)
-    suite = make_suite(cfg.env, cfg.seed, cfg.suite)
-    spec = get_method(cfg.method)
-    probe = suite.make_env()
-    agent = spec.build_seeds(cfg.algo, probe.obs_dim, probe.act_dim, [cfg.seed], device)
+        seeds = "seed " + " ".join(str(c.seed) for c in cfgs)
+        print(
+            f"harness: building {cfg.env} ({label}) and the {cfg.method} agent, {seeds} …", file=sys.stderr, flush=True
+        )
+    suites = [make_suite(c.env, c.seed, c.suite) for c in cfgs]
+    probe = suites[0].make_env()
+    agent = get_method(cfg.method).build_seeds(cfg.algo, probe.obs_dim, probe.act_dim, [c.seed for c in cfgs], device)
     probe.close()
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer(cfgs, suites, agent)
+    started: list[Tracker] = []
     try:
-        if found is not None:
-            meta, state = found
-            try:
-                trainer.load_state_dict(state)
-            except Exception as e:  # noqa: BLE001 - shapes or keys of another code version
-                reason = f"checkpoint {ckpt_path} does not fit this code version: {type(e).__name__}: {_first_line(e)}"
-                tracker.end(meta.run_id, "KILLED", reason)
-                raise CheckpointError(f"{reason}; the run stays KILLED; rerun with --fresh") from None
-            tracker.resume(meta.run_id)
-            tracker.set_tags(_device_tags(device, cfg))  # the device it resumed on (may differ from the first)
-        else:
-            _end_orphans(tracker, cfg, ckpt_path)
-            tags = {**_tags(cfg), **_device_tags(device, cfg), CHECKPOINT_TAG: str(ckpt_path.resolve()), **opts.tags}
-            tracker.start(f"{cfg.method}-{cfg.env}-s{cfg.seed}", tags, {**cfg.params(), "device": str(device)})
-            # iteration 0 before any training: a kill from here on leaves a resumable run, never an orphan
-            _save(cfg, tracker, trainer, ckpt_path)
-            tracker.log_dict(json.loads(to_json(cfg)), "config.json")
-        metrics = _train(cfg, opts, trainer, tracker, ckpt_path)
+        fresh = trainer.state_dicts()
+        states = [fresh[k] if got is None else got[1] for k, (_, _, _, got) in enumerate(batch)]
+        try:
+            trainer.load_state_dicts(states)
+        except Exception as e:  # noqa: BLE001 - shapes or keys of another code version
+            reasons = []
+            for (_, _c, tracker, got), path in zip(batch, paths, strict=True):
+                if got is not None:
+                    reasons.append(
+                        f"checkpoint {path} does not fit this code version: {type(e).__name__}: {_first_line(e)}"
+                    )
+                    tracker.end(got[0].run_id, "KILLED", reasons[-1])
+            more = f" (and {len(reasons) - 1} more seed(s))" if len(reasons) > 1 else ""
+            raise CheckpointError(f"{reasons[0]}{more}; the run stays KILLED; rerun with --fresh") from None
+        for (_, c, tracker, got), path in zip(batch, paths, strict=True):
+            if got is not None:
+                tracker.resume(got[0].run_id)
+                tracker.set_tags(_device_tags(device, c))  # the device it resumed on (may differ from the first)
+            else:
+                _end_orphans(tracker, c, path)
+                tags = {**_tags(c), **_device_tags(device, c), CHECKPOINT_TAG: str(path.resolve()), **opts.tags}
+                tracker.start(f"{c.method}-{c.env}-s{c.seed}", tags, {**c.params(), "device": str(device)})
+            started.append(tracker)
+        # iteration 0 before any training: a kill from here on leaves a resumable run, never an orphan
+        _save_all(cfgs, trackers, trainer, paths, only=[got is None for *_, got in batch])
+        for _, c, tracker, got in batch:
+            if got is None:
+                tracker.log_dict(json.loads(to_json(c)), "config.json")
+        metrics = _train(cfgs, opts, trainer, trackers, paths)
     except KeyboardInterrupt:
-        if tracker.run_id is not None:
+        for tracker in started:
             tracker.end(tracker.run_id, "KILLED", "interrupted (SIGINT); rerun the same command to resume")
         raise
     except CheckpointError as e:
-        if tracker.run_id is not None:  # e.g. a full or read-only checkpoint folder: resumable later
+        for tracker in started:  # e.g. a full or read-only checkpoint folder: resumable later
             tracker.end(tracker.run_id, "KILLED", str(e))
         raise
     except Exception as e:
-        if tracker.run_id is not None:
+        for tracker in started:
             tracker.end(tracker.run_id, "FAILED", f"{type(e).__name__}: {_first_line(e)}")
         raise
     finally:
         trainer.close()
-    tracker.log_artifact(ckpt_path, "checkpoints")
-    tracker.finish("FINISHED")
-    return RunOutcome(tracker.run_id, "finished" if found is None else "resumed-finished", metrics)
+    out = {}
+    for (i, _, tracker, got), path, m in zip(batch, paths, metrics, strict=True):
+        tracker.log_artifact(path, "checkpoints")
+        tracker.finish("FINISHED")
+        out[i] = RunOutcome(tracker.run_id, "finished" if got is None else "resumed-finished", m)
+    return out
 
 
 def _checked_checkpoint(
@@ -237,12 +320,24 @@ def _end_orphans(tracker: Tracker, cfg: RunConfig, ckpt_path: Path) -> None:
             tracker.end(orphan.info.run_id, "KILLED", f"killed before its first checkpoint; superseded by {_me()}")
 
 
-def _save(cfg: RunConfig, tracker: Tracker, trainer: Trainer, path: Path) -> None:
-    assert tracker.run_id is not None
-    meta = checkpoint.Meta(
-        tracker.run_id, cfg.config_hash, to_json(cfg), tracker.experiment_name, trainer.iteration, trainer.env_steps
-    )
-    checkpoint.save(path, meta, trainer.state_dict())
+def _save_all(
+    cfgs: list[RunConfig], trackers: list[Tracker], trainer: Trainer, paths: list[Path], only: list[bool] | None = None
+) -> None:
+    """Each seed's checkpoint (or those ``only`` marks), from one read of the batched agent's state."""
+    for k, state in enumerate(trainer.state_dicts()):
+        if only is not None and not only[k]:
+            continue
+        tracker, cfg = trackers[k], cfgs[k]
+        assert tracker.run_id is not None
+        meta = checkpoint.Meta(
+            tracker.run_id,
+            cfg.config_hash,
+            to_json(cfg),
+            tracker.experiment_name,
+            trainer.iteration,
+            state["env_steps"],
+        )
+        checkpoint.save(paths[k], meta, state)
 
 
 def _me() -> str:
@@ -254,34 +349,43 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else ""
 
 
-def _train(cfg: RunConfig, opts: RunOptions, trainer: Trainer, tracker: Tracker, ckpt_path: Path) -> dict[str, float]:
-    sch = cfg.schedule
+def _train(
+    cfgs: list[RunConfig], opts: RunOptions, trainer: Trainer, trackers: list[Tracker], paths: list[Path]
+) -> list[dict[str, float]]:
+    """Iterate to the end; log every seed's metrics to its own run; the last metrics per seed."""
+    cfg, sch, k = cfgs[0], cfgs[0].schedule, len(cfgs)
+    seeds = f" seed {cfg.seed}" if k == 1 else f" seeds {','.join(str(c.seed) for c in cfgs)}"
+    states = trainer.state_dicts()
     bar = tqdm(
-        total=trainer.total_env_steps(),
-        initial=trainer.env_steps,
+        total=trainer.total_env_steps() * k,
+        initial=sum(int(st["env_steps"]) for st in states),
         unit="step",
         disable=not opts.progress,
         file=sys.stderr,
         dynamic_ncols=True,
-        desc=f"{cfg.method} {cfg.env}",
+        desc=f"{cfg.method} {cfg.env}" + ("" if k == 1 else seeds),
     )
-    last: dict[str, float] = {}
+    last: list[dict[str, float]] = [{} for _ in cfgs]
     while trainer.iteration < sch.num_iterations:
-        log = trainer.run_iteration(time.perf_counter)
-        tracker.log_metrics(log.metrics, log.env_steps)
-        last.update(log.metrics)
-        if log.evals:
-            _log_latents(tracker, log)
-        if opts.on_iteration is not None:
-            opts.on_iteration(log)
-        if log.iteration % sch.checkpoint_every == 0 or log.iteration == sch.num_iterations:
-            _save(cfg, tracker, trainer, ckpt_path)
-        bar.update(log.env_steps - bar.n)
-        ev = {k.split("/")[1]: v for k, v in last.items() if k.endswith(("/success_rate",)) and k.startswith("eval/")}
+        logs = trainer.run_iteration(time.perf_counter)
+        for tracker, log, seen in zip(trackers, logs, last, strict=True):
+            tracker.log_metrics(log.metrics, log.env_steps)
+            seen.update(log.metrics)
+            if log.evals:
+                _log_latents(tracker, log)
+            if opts.on_iteration is not None:
+                opts.on_iteration(log)
+        iteration = logs[0].iteration
+        if iteration % sch.checkpoint_every == 0 or iteration == sch.num_iterations:
+            _save_all(cfgs, trackers, trainer, paths)
+        bar.update(sum(log.env_steps for log in logs) - bar.n)
+        ev = {
+            kk.split("/")[1]: v for kk, v in last[0].items() if kk.endswith("/success_rate") and kk.startswith("eval/")
+        }
         bar.set_postfix(
-            it=f"{log.iteration}/{sch.num_iterations}",
-            **{f"{k}_succ": f"{v:.2f}" for k, v in ev.items()},
-            test_ret=f"{last.get('eval/test/return', float('nan')):.1f}",
+            it=f"{iteration}/{sch.num_iterations}",
+            **{f"{kk}_succ": f"{v:.2f}" for kk, v in ev.items()},
+            test_ret=f"{last[0].get('eval/test/return', float('nan')):.1f}",
         )
     bar.close()
     return last

@@ -6,7 +6,7 @@ never this module, so the import graph has no cycle: trainer -> loops -> config 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 from harness.offpolicy import OffPolicyTrainer
@@ -18,18 +18,22 @@ __all__ = ["IterationLog", "Trainer", "make_trainer"]
 
 
 class Trainer(Protocol):
+    """A training loop of K seeds in lockstep (K = 1 for an ordinary run; issue #11)."""
+
+    num_seeds: int
     iteration: int
-    """Completed iterations."""
-    env_steps: int
-    """Training env steps so far (meta-test steps are not counted, as in oyster)."""
+    """Completed iterations (the same for every seed)."""
 
-    def run_iteration(self, clock: Callable[[], float]) -> IterationLog: ...
+    def run_iteration(self, clock: Callable[[], float]) -> list[IterationLog]:
+        """One iteration of every seed: one log per seed, in seed order."""
 
-    def total_env_steps(self) -> int: ...
+    def total_env_steps(self) -> int:
+        """Training env steps of one seed's whole run."""
 
-    def state_dict(self) -> dict[str, Any]: ...
+    def state_dicts(self) -> list[dict[str, Any]]:
+        """One checkpointable state per seed, each what that seed alone would save."""
 
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def load_state_dicts(self, states: Sequence[dict[str, Any]]) -> None: ...
 
     def close(self) -> None: ...
 
@@ -38,7 +42,8 @@ TRAINERS: dict[str, type] = {"off-policy": OffPolicyTrainer, "on-policy": OnPoli
 """The loop of each method family (`MethodSpec.family`)."""
 
 
-def make_trainer(cfg: Any, suite: Any, agent: Any) -> Trainer:
-    """The loop of the method's family: off-policy (SAC family) or on-policy (recurrent PPO family)."""
-    trainer: Trainer = TRAINERS[get_method(cfg.method).family](cfg, suite, agent)
+def make_trainer(cfgs: Sequence[Any], suites: Sequence[Any], agent: Any) -> Trainer:
+    """The loop of the method's family for seeds ``cfgs`` (one config and suite per seed, in the agent's
+    seed order): off-policy (SAC family, any K) or on-policy (recurrent PPO family, K = 1)."""
+    trainer: Trainer = TRAINERS[get_method(cfgs[0].method).family](cfgs, suites, agent)
     return trainer

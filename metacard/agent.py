@@ -2,7 +2,8 @@
 
 Paper: ../shared/seeds/000_1d3090884bfc863e.txt (Eqs. 2–15, Algorithm 1); every open choice
 is documented in docs/methods/metacard.md. Acting is PEARL's (`SetEncoderAgent`); the value
-side is `ContextAwareCritic` (Q = ψᵀw) and the losses are `metacard.losses`.
+side is `ContextAwareCritic` (Q = ψᵀw) and the losses are `metacard.losses`. Every network and
+tensor has a leading seed axis K (`metacard.core.seeds`); K = 1 is the ordinary run.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from torch import Tensor, nn
 
 from metacard.config import BETA_MAX, MetaCARDConfig
 from metacard.core.acting import SetEncoderAgent
-from metacard.core.device import restore_generator
+from metacard.core.device import restore_generators
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
 from metacard.core.sac import Temperature, repeat_per_task, soft_update
 from metacard.core.types import TrainBatch
@@ -45,7 +46,7 @@ GRAD_TERMS = ("log_p_q", "kl", "card_r", "card_psi")
 
 @dataclass(frozen=True)
 class MetaCARDLosses:
-    """Every loss of one gradient step, before any backward pass (scalars)."""
+    """Every loss of one gradient step, before any backward pass (one value per seed [K])."""
 
     r: Tensor  # Eq. 5
     aux: Tensor  # Eq. 8 (0 without phi_uses_z)
@@ -61,7 +62,7 @@ class MetaCARDLosses:
     log_p_q: Tensor  # −log p(Q) of Eq. 15: a Q-space Bellman error with z kept (see encoder_critic_target)
     q_mean: Tensor
     log_pi_mean: Tensor
-    stats: dict[str, Tensor]  # detached diagnostics (docs/methods/metacard.md, "Logged metrics")
+    stats: dict[str, Tensor]  # detached diagnostics [K] (docs/methods/metacard.md, "Logged metrics")
 
 
 class MetaCARDAgent(SetEncoderAgent):
@@ -73,9 +74,18 @@ class MetaCARDAgent(SetEncoderAgent):
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
         self._temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
-        self.log_alpha = self._temperature.log_alpha
+        self.build_optimizers()
+        self.num_updates = 0  # drives `diagnostics_every`
+        # the last measured [K, len(GRAD_TERMS)], held between measurements
+        self.encoder_grad_norms = torch.zeros(self.num_seeds, len(GRAD_TERMS), device=self.device)
+
+    def networks(self) -> dict[str, nn.Module]:
+        return {"encoder": self.encoder, "policy": self.policy, "critic": self.critic, "temperature": self._temperature}
+
+    def build_optimizers(self) -> None:
         # one Adam over every trained group (Adam is per-parameter, so this equals one optimiser per
         # network) with the fused kernel (~3x faster on CPU); ψ̄ only moves by Polyak averaging
+        cfg = self.cfg
         self.optimizer = torch.optim.Adam(
             [
                 {"params": params, "lr": cfg.sac.temperature_lr if name == "temperature" else cfg.net.lr, "name": name}
@@ -84,8 +94,18 @@ class MetaCARDAgent(SetEncoderAgent):
             ],
             fused=True,
         )
-        self.num_updates = 0  # drives `diagnostics_every`
-        self.encoder_grad_norms = torch.zeros(len(GRAD_TERMS), device=self.device)  # the last measured, held between
+
+    def merge_seeds(self, others: list[MetaCARDAgent]) -> MetaCARDAgent:
+        """`SetEncoderAgent.merge_seeds`, the held encoder gradient norms stacked along the seed axis too."""
+        norms = torch.cat([a.encoder_grad_norms for a in (self, *others)])
+        super().merge_seeds(others)
+        self.encoder_grad_norms = norms
+        return self
+
+    @property
+    def log_alpha(self) -> nn.Parameter:
+        """log α_SAC [K] (read through the module: `merge_seeds` replaces the parameter)."""
+        return self._temperature.log_alpha
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameters by the paper's names: encoder g, policy π, φ, w, f, h, ψ, ψ̄ and log α_SAC."""
@@ -96,42 +116,44 @@ class MetaCARDAgent(SetEncoderAgent):
 
     @property
     def temperature(self) -> Tensor:
+        """α_SAC per seed [K], without gradient."""
         return self._temperature.value
 
     def losses(self, batch: TrainBatch) -> MetaCARDLosses:
         """All losses on one batch with one z per task (Alg. 1 line 9); nothing is stepped."""
         cfg, sac, critic = self.cfg, self.cfg.sac, self.critic
         n = self.data_spec.batch_size
-        belief, z_task = self.encode(batch.context)  # [T, Z], reparameterised
-        rl = batch.rl.flat()  # [T*B, *]
-        z = repeat_per_task(z_task, n)  # [T*B, Z]
+        belief, z_task = self.encode(batch.context)  # [K, T, Z], reparameterised
+        rl = batch.rl.flat()  # [K, T*B, *]
+        z = repeat_per_task(z_task, n)  # [K, T*B, Z]
         z_bar = z.detach()  # the paper's z̄
-        w = repeat_per_task(critic.reward_weights(z_task), n)  # w(z) [T*B, D], computed once per task
+        w = repeat_per_task(critic.reward_weights(z_task), n)  # w(z) [K, T*B, D], computed once per task
         w_bar = w.detach()  # w(z̄) as a fixed weight vector in targets and the actor's Q
 
         # Eqs. 5–9: reward weights and features
         if critic.phi_uses_z:
-            phi_obs, phi_next = critic.state_features(torch.cat([rl.obs, rl.next_obs]), torch.cat([z, z])).chunk(2)
+            obs_both, z_both = torch.cat([rl.obs, rl.next_obs], -2), torch.cat([z, z], -2)  # s and s' in one forward
+            phi_obs, phi_next = critic.state_features(obs_both, z_both).chunk(2, dim=-2)
             phi_next_pred = critic.predict_next_features(phi_obs, rl.act)
             l_aux = auxiliary_loss(phi_next_pred, phi_next, critic.predict_action(phi_obs, phi_next), rl.act)
         else:  # the paper's φ(s, a, s') for reward-only families, trained by L_r alone
             phi_next = critic.transition_features(rl.obs, rl.act, rl.next_obs)
-            l_aux = rl.rew.new_zeros(())
+            l_aux = rl.rew.new_zeros(self.num_seeds)
         l_r = reward_loss(phi_next, w, sac.reward_scale * rl.rew)  # r is the scaled reward throughout
         l_dyn = dynamics_loss(l_r, l_aux, cfg.lam)
 
         # Eq. 10: the CSF target, a' ~ π(s', z̄), target ψ̄; no gradient reaches anything
-        alpha = self.temperature
+        alpha = self._temperature.weight  # [K, 1, 1]
         with torch.no_grad():
-            pi_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generator=self.generator)
-            psi_next = critic.target_psi(rl.next_obs, pi_next.action, z_bar)  # [2, T*B, D]
+            pi_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generators=self.generators)
+            psi_next = critic.target_psi(rl.next_obs, pi_next.action, z_bar)  # [K, 2, T*B, D]
             psi_hat = csf_target(phi_next.detach(), rl.terminated, psi_next, w_bar, sac.discount)
             soft = (1.0 - rl.terminated) * sac.discount * alpha * pi_next.log_prob if cfg.entropy_backup else None
-            y = q_target(psi_hat, w_bar, soft)  # [T*B, 1]
+            y = q_target(psi_hat, w_bar, soft)  # [K, T*B, 1]
             y_r = reward_q_target(sac.reward_scale * rl.rew, rl.terminated, psi_next, w_bar, sac.discount)
 
         # Eq. 11: z (not z̄) inside ψ_j(s, a, z)ᵀ w(z), so a Bellman error of this Q can train g_η
-        psi = critic.psi(rl.obs, rl.act, z)  # [2, T*B, D]
+        psi = critic.psi(rl.obs, rl.act, z)  # [K, 2, T*B, D]
         q_pred = q_values(psi, w)
         l_critic = critic_loss(q_pred, y)
         # −log p(Q) of Eq. 15: Eq. 11's target holds no reward beyond the model's own φᵀw(z̄), so the
@@ -145,14 +167,14 @@ class MetaCARDAgent(SetEncoderAgent):
         l_card = card_r + card_psi
 
         # Eqs. 12–13: the actor sees z̄ and Q = min_j ψ_j(s, ã, z̄)ᵀ w(z̄)
-        pi = self.policy(torch.cat([rl.obs, z_bar], -1), generator=self.generator)
+        pi = self.policy(torch.cat([rl.obs, z_bar], -1), generators=self.generators)
         q_new = min_q(critic.psi(rl.obs, pi.action, z_bar), w_bar)
         l_actor = actor_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
         l_temp = self._temperature.loss(pi.log_prob)
 
         # Eq. 15
         bottleneck = cfg.encoder.information_bottleneck
-        kl_per_task = belief.kl_to_standard_normal() if bottleneck else z_task.new_zeros(len(z_task))
+        kl_per_task = belief.kl_to_standard_normal() if bottleneck else z_task.new_zeros(z_task.shape[:-1])  # [K, T]
         kl = cfg.encoder.kl_weight * reduce_kl(kl_per_task, cfg.kl_reduction)
         l_enc = encoder_loss(l_q, kl_per_task, l_card, cfg.encoder.kl_weight, cfg.beta, cfg.kl_reduction)
         stats = {**(belief.diagnostics() if bottleneck else {}), **_psi_error_split(psi.detach(), psi_hat, w_bar)}
@@ -169,8 +191,8 @@ class MetaCARDAgent(SetEncoderAgent):
             kl=kl,
             encoder=l_enc,
             log_p_q=l_q,
-            q_mean=q_pred.mean().detach(),
-            log_pi_mean=pi.log_prob.mean().detach(),
+            q_mean=q_pred.mean((-3, -2, -1)).detach(),
+            log_pi_mean=pi.log_prob.mean((-2, -1)).detach(),
             stats=stats,
         )
 
@@ -220,13 +242,13 @@ class MetaCARDAgent(SetEncoderAgent):
             **losses.stats,
         }
         if every:
-            named |= {f"grad/encoder/{t}": self.encoder_grad_norms[i] for i, t in enumerate(GRAD_TERMS)}
-        # 0-dim device tensors: the loop sums them and fetches once per iteration (docs/device.md)
-        return {k: v.detach().reshape(()) for k, v in named.items()} | self.effective_weights()
+            named |= {f"grad/encoder/{t}": self.encoder_grad_norms[:, i] for i, t in enumerate(GRAD_TERMS)}
+        # [K] device tensors: the loop sums them and fetches once per iteration (docs/device.md)
+        return {k: v.detach() for k, v in named.items()} | self.effective_weights()
 
     def _encoder_grad_norms(self, losses: MetaCARDLosses) -> Tensor:
-        """‖∇_η term‖₂ over the encoder's parameters for each of `GRAD_TERMS`, as they enter Eq. 15
-        (α and β included; 0 for a term not in the graph, e.g. β = 0) [4]."""
+        """‖∇_η term‖₂ over each seed's encoder parameters for each of `GRAD_TERMS`, as they enter Eq. 15
+        (α and β included; 0 for a term not in the graph, e.g. β = 0) [K, 4]."""
         params = [p for p in self.encoder.parameters() if p.requires_grad]
         beta = self.cfg.beta
         terms = (losses.log_p_q, losses.kl, beta * losses.card_r, beta * losses.card_psi)
@@ -234,18 +256,21 @@ class MetaCARDAgent(SetEncoderAgent):
         norms = []
         for term, used in zip(terms, in_loss):
             if not (used and term.requires_grad):
-                norms.append(term.new_zeros(()))
+                norms.append(term.new_zeros(self.num_seeds))
                 continue
-            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
-            norms.append(torch.stack([g.pow(2).sum() for g in grads if g is not None]).sum().sqrt())
-        return torch.stack(norms).detach()
+            # seeds share no parameters: seed k's slice of ∇(Σ_k term_k) is the gradient of its own term
+            grads = torch.autograd.grad(term.sum(), params, retain_graph=True, allow_unused=True)
+            squares = [g.pow(2).flatten(1).sum(-1) for g in grads if g is not None]  # [K] each
+            norms.append(torch.stack(squares).sum(0).sqrt())
+        return torch.stack(norms, dim=-1).detach()
 
     def _backward(self, loss: Tensor, *names: str) -> None:
-        """Accumulate ∇loss into the named groups only (absent ones, f and h without φ(s, z), are skipped)."""
+        """Accumulate ∇loss into the named groups only (absent ones, f and h without φ(s, z), are skipped);
+        ``loss`` is per seed [K], and its sum gives each seed its own gradient."""
         groups = self.param_groups()
         params = [p for n in names if n in groups for p in groups[n] if p.requires_grad]
         if loss.requires_grad and params:
-            loss.backward(inputs=params, retain_graph=True)  # the four losses share one graph
+            loss.sum().backward(inputs=params, retain_graph=True)  # the four losses share one graph
 
     def state_dict(self) -> dict[str, Any]:
         nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "critic")}
@@ -253,7 +278,7 @@ class MetaCARDAgent(SetEncoderAgent):
             "nets": nets,
             "log_alpha": self.log_alpha.detach().clone(),
             "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
+            "generators": [g.get_state() for g in self.generators],
             "num_updates": self.num_updates,
             "encoder_grad_norms": self.encoder_grad_norms.clone(),
         }
@@ -265,21 +290,21 @@ class MetaCARDAgent(SetEncoderAgent):
             self.log_alpha.copy_(state["log_alpha"])
         # Adam adopts same-dtype state tensors as they are: copy so two agents never share moments
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-        restore_generator(self.generator, state["generator"])
+        restore_generators(self.generators, state["generators"])
         self.num_updates = int(state.get("num_updates", 0))  # older checkpoints: diagnostics restart
-        norms = state.get("encoder_grad_norms", torch.zeros(len(GRAD_TERMS)))
+        norms = state.get("encoder_grad_norms", torch.zeros(self.num_seeds, len(GRAD_TERMS)))
         self.encoder_grad_norms = norms.to(self.device, copy=True)
 
 
 def _psi_error_split(psi: Tensor, psi_hat: Tensor, w_bar: Tensor) -> dict[str, Tensor]:
     """|ψ_j − ψ̂| split into its component along the unit vector of w(z̄) and the rest (L2 norms,
-    mean over heads and transitions): Eq. 11 trains ψ only along w, so only the first is fitted."""
+    mean over heads and transitions, per seed [K]): Eq. 11 trains ψ only along w, so only the first is fitted."""
     with torch.no_grad():
-        err = psi - psi_hat  # [H, T*B, D]
-        unit = w_bar / w_bar.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [T*B, D]
-        along = (err * unit).sum(-1, keepdim=True)  # [H, T*B, 1]
-        rest = (err - along * unit).norm(dim=-1)
-        return {"card/psi_err_along_w": along.abs().mean(), "card/psi_err_orth_w": rest.mean()}
+        err = psi - psi_hat.unsqueeze(-3)  # [K, H, T*B, D]
+        unit = (w_bar / w_bar.norm(dim=-1, keepdim=True).clamp_min(1e-12)).unsqueeze(-3)  # [K, 1, T*B, D]
+        along = (err * unit).sum(-1, keepdim=True)  # [K, H, T*B, 1]
+        rest = (err - along * unit).norm(dim=-1)  # [K, H, T*B]
+        return {"card/psi_err_along_w": along.abs().mean((-3, -2, -1)), "card/psi_err_orth_w": rest.mean((-2, -1))}
 
 
 def for_task_family(cfg: MetaCARDConfig, changes: TaskChanges) -> MetaCARDConfig:

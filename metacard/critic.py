@@ -2,7 +2,8 @@
 
 Networks: features φ_μ, reward weights w_φ(z), forward model f_ξ, inverse model h_ρ, twin
 context-aware successor features ψ_ζ1,2 with Polyak targets. Implements
-`metacard.core.protocols.SuccessorFeatureCritic`: ``q == (psi * reward_weights).sum(-1)``.
+`metacard.core.protocols.SuccessorFeatureCritic`: ``q == (psi * reward_weights.unsqueeze(-3)).sum(-1)``.
+Every network holds a leading seed axis K (`metacard.core.seeds`): inputs and outputs are [K, B, *].
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ def _feature_init(hidden: tuple[int, ...]) -> float:
 
 
 class ContextAwareCritic(nn.Module):
-    """All of MetaCARD's value-side networks; shapes use B transitions (usually T*B flattened).
+    """All of MetaCARD's value-side networks; shapes use K seeds and B transitions (usually T*B flattened).
 
     With ``phi_uses_z`` the features are state features φ(x, z) (reward features φ(s', z),
     Eq. 5) and the forward and inverse models exist; otherwise the features are the paper's
@@ -50,37 +51,37 @@ class ContextAwareCritic(nn.Module):
 
     # ---- features and reward weights (Eq. 3) -------------------------------------------------
     def state_features(self, obs: Tensor, z: Tensor) -> Tensor:
-        """φ_μ(x, z) [B, D]; only with ``phi_uses_z``."""
+        """φ_μ(x, z) [K, B, D]; only with ``phi_uses_z``."""
         return self.phi(torch.cat([obs, z], -1))
 
     def transition_features(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
-        """φ_μ(s, a, s') [B, D]; only without ``phi_uses_z``."""
+        """φ_μ(s, a, s') [K, B, D]; only without ``phi_uses_z``."""
         return self.phi(torch.cat([obs, act, next_obs], -1))
 
     def reward_weights(self, z: Tensor) -> Tensor:
-        """w_φ(z) [B, D]."""
+        """w_φ(z) [K, B, D]."""
         return self.w(z)
 
     def predict_next_features(self, phi_obs: Tensor, act: Tensor) -> Tensor:
-        """f_ξ(φ(s, z), a) -> φ̂(s', z) [B, D] (Eq. 6)."""
+        """f_ξ(φ(s, z), a) -> φ̂(s', z) [K, B, D] (Eq. 6)."""
         return self.forward_model(torch.cat([phi_obs, act], -1))
 
     def predict_action(self, phi_obs: Tensor, phi_next: Tensor) -> Tensor:
-        """h_ρ(φ(s, z), φ(s', z)) -> â [B, A] (Eq. 7)."""
+        """h_ρ(φ(s, z), φ(s', z)) -> â [K, B, A] (Eq. 7)."""
         return self.inverse_model(torch.cat([phi_obs, phi_next], -1))
 
     # ---- successor features and Q (Eqs. 4, 12) ------------------------------------------------
     def psi(self, obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
-        """ψ_ζj(s, a, z) [heads, B, D], both heads in one batched matmul."""
+        """ψ_ζj(s, a, z) [K, heads, B, D], both heads in one batched matmul."""
         return self.psi_net(torch.cat([obs, act, z], -1))
 
     def target_psi(self, obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
-        """Polyak-averaged ψ̄_ζj(s, a, z) [heads, B, D] (the paper's footnote 1)."""
+        """Polyak-averaged ψ̄_ζj(s, a, z) [K, heads, B, D] (the paper's footnote 1)."""
         return self.psi_target(torch.cat([obs, act, z], -1))
 
     def q(self, obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
-        """Q_j = ψ_jᵀ w(z) [heads, B, 1] (Eq. 4)."""
-        return (self.psi(obs, act, z) * self.reward_weights(z)).sum(-1, keepdim=True)
+        """Q_j = ψ_jᵀ w(z) [K, heads, B, 1] (Eq. 4)."""
+        return (self.psi(obs, act, z) * self.reward_weights(z).unsqueeze(-3)).sum(-1, keepdim=True)
 
     def groups(self) -> dict[str, nn.Module]:
         """Parameter groups by the paper's names: each is trained by one loss (Alg. 1 lines 10–12)."""

@@ -3,6 +3,10 @@
 Shapes: B transitions (T*B flattened in the agent), H critic heads, D = feature_dim,
 A = action dim. Expectations over the replay batch are means over B; vector errors
 |x| are L1 norms over the last axis; per-head losses are summed over the heads.
+
+Every function is rank-polymorphic in a leading seed axis K (`metacard.core.seeds`): it reduces
+over negative dims only, so [H, B, D]-style inputs give a scalar and [K, H, B, D]-style inputs
+give one value per seed [K]. Shapes below are written without the optional (K,).
 """
 
 from __future__ import annotations
@@ -19,13 +23,13 @@ from metacard.core.sac import policy_loss
 # Eq. 5
 def reward_loss(phi_next: Tensor, w: Tensor, rew: Tensor) -> Tensor:
     """L_r = E[½ (r − φ(s', z)ᵀ w(z))²]; phi_next, w [B, D], rew [B, 1]."""
-    return 0.5 * (rew - (phi_next * w).sum(-1, keepdim=True)).pow(2).mean()
+    return 0.5 * (rew - (phi_next * w).sum(-1, keepdim=True)).pow(2).mean((-2, -1))
 
 
 # Eq. 8
 def auxiliary_loss(phi_next_pred: Tensor, phi_next: Tensor, act_pred: Tensor, act: Tensor) -> Tensor:
     """L_aux = E[|φ̂(s', z) − φ(s', z)|₁ + |â − a|₁]; features [B, D], actions [B, A]."""
-    return ((phi_next_pred - phi_next).abs().sum(-1) + (act_pred - act).abs().sum(-1)).mean()
+    return ((phi_next_pred - phi_next).abs().sum(-1) + (act_pred - act).abs().sum(-1)).mean(-1)
 
 
 # Eq. 9
@@ -37,13 +41,13 @@ def dynamics_loss(l_r: Tensor, l_aux: Tensor, lam: float) -> Tensor:
 # Eq. 12 (before the min)
 def q_values(psi: Tensor, w: Tensor) -> Tensor:
     """Q_j = ψ_jᵀ w [H, B, 1] from psi [H, B, D] and w [B, D]."""
-    return (psi * w).sum(-1, keepdim=True)
+    return (psi * w.unsqueeze(-3)).sum(-1, keepdim=True)
 
 
 # Eq. 12
 def min_q(psi: Tensor, w: Tensor) -> Tensor:
     """Q = min_j ψ_jᵀ w [B, 1]."""
-    return functools.reduce(torch.minimum, q_values(psi, w).unbind(0))  # cheaper backward than .min(dim=0)
+    return functools.reduce(torch.minimum, q_values(psi, w).unbind(-3))  # cheaper backward than .min(dim=-3)
 
 
 # Eq. 10
@@ -53,8 +57,8 @@ def csf_target(phi_next: Tensor, terminated: Tensor, psi_next: Tensor, w_bar: Te
     phi_next [B, D], terminated [B, 1], psi_next [H, B, D] (target heads at a' ~ π(s', z̄)),
     w_bar [B, D]. Taking the head whose Q is smallest makes ψ̂ᵀw SAC's clipped double-Q target.
     """
-    j = q_values(psi_next, w_bar).squeeze(-1).argmin(dim=0)  # [B]
-    chosen = psi_next[j, torch.arange(psi_next.shape[1], device=psi_next.device)]  # [B, D]
+    j = q_values(psi_next, w_bar).argmin(dim=-3, keepdim=True)  # [1, B, 1]
+    chosen = torch.take_along_dim(psi_next, j, dim=-3).squeeze(-3)  # [B, D]
     return phi_next + (1.0 - terminated) * discount * chosen
 
 
@@ -68,7 +72,7 @@ def q_target(psi_hat: Tensor, w_bar: Tensor, entropy_term: Tensor | None = None)
 # Eq. 11
 def critic_loss(q_pred: Tensor, y: Tensor) -> Tensor:
     """L_critic = Σ_j E[½ (ψ_j(s, a, z)ᵀ w(z) − y)²]; q_pred [H, B, 1], y [B, 1] (no gradient)."""
-    return 0.5 * (q_pred - y).pow(2).mean(dim=(1, 2)).sum()
+    return 0.5 * (q_pred - y.unsqueeze(-3)).pow(2).mean(dim=(-2, -1)).sum(-1)
 
 
 # Eq. 13
@@ -80,13 +84,13 @@ def actor_loss(pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mea
 # Eq. 14 (ψ term, as written)
 def psi_error(psi: Tensor, psi_hat: Tensor) -> Tensor:
     """Σ_j E[|ψ_j(s, a, z) − ψ̂(s, a, z̄)|₁]; psi [H, B, D], psi_hat [B, D] (no gradient)."""
-    return (psi - psi_hat).abs().sum(-1).mean(-1).sum()
+    return (psi - psi_hat.unsqueeze(-3)).abs().sum(-1).mean(-1).sum(-1)
 
 
 # Eq. 14 (ψ term measured along w(z̄), the only direction Eq. 11 trains ψ in)
 def psi_error_along_w(psi: Tensor, psi_hat: Tensor, w_bar: Tensor) -> Tensor:
     """Σ_j E[|(ψ_j(s, a, z) − ψ̂)ᵀ w(z̄)|] (Q units); psi [H, B, D], psi_hat, w_bar [B, D] (no gradient)."""
-    return ((psi - psi_hat) * w_bar).sum(-1).abs().mean(-1).sum()
+    return ((psi - psi_hat.unsqueeze(-3)) * w_bar.unsqueeze(-3)).sum(-1).abs().mean(-1).sum(-1)
 
 
 # Eq. 14
@@ -124,7 +128,7 @@ def encoder_loss(
 
 
 def reduce_kl(kl_per_task: Tensor, reduction: str) -> Tensor:
-    """Σ_tasks (``"sum"``) or mean over tasks (``"mean"``) of the per-task KL [T] -> scalar."""
+    """Σ_tasks (``"sum"``) or mean over tasks (``"mean"``) of the per-task KL [T] -> scalar ([K, T] -> [K])."""
     if reduction not in ("sum", "mean"):
         raise ValueError(f"kl_reduction must be 'sum' or 'mean', got {reduction!r}")
-    return kl_per_task.sum() if reduction == "sum" else kl_per_task.mean()
+    return kl_per_task.sum(-1) if reduction == "sum" else kl_per_task.mean(-1)

@@ -51,7 +51,7 @@ def adapted_vs_prior(
     probe = suite.make_env()
     seed_torch_init(seed)
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer([cfg], [suite], agent)
     while trainer.iteration < cfg.schedule.num_iterations:
         trainer.run_iteration(time.perf_counter)
     episodes = cfg.protocol.episodes_per_trial

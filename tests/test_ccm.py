@@ -46,12 +46,13 @@ def _agent(overrides: dict | None = None):
 def _train_batch(agent, seed: int = 0) -> TrainBatch:
     spec = agent.data_spec
     t = spec.meta_batch
-    return TrainBatch(
-        np.arange(t),
+    one_seed = TrainBatch(
+        torch.arange(t),
         _batch(t, spec.context_size, 2, 2, seed=seed),
         _batch(t, spec.batch_size, 2, 2, seed=seed + 1),
         _batch(t, spec.context_size, 2, 2, seed=seed + 2),
     )
+    return TrainBatch.stack([one_seed])  # the seed axis, K = 1
 
 
 def _modules(agent) -> dict[str, torch.nn.Module]:
@@ -82,56 +83,56 @@ def _changed(agent, before: dict[str, list[torch.Tensor]]) -> set[str]:
 
 
 def test_bilinear_logits_by_hand() -> None:
-    z_a = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
-    z_k = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
-    w = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
+    z_a = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])  # one seed
+    z_k = torch.tensor([[[1.0, 2.0], [3.0, 4.0]]])
+    w = torch.tensor([[[1.0, 0.0], [0.0, 2.0]]])
     # z_a W z_kᵀ = [[1, 3], [4, 8], [5, 11]], minus each row's max
-    torch.testing.assert_close(bilinear_logits(z_a, z_k, w), torch.tensor([[-2.0, 0.0], [-4.0, 0.0], [-6.0, 0.0]]))
+    torch.testing.assert_close(bilinear_logits(z_a, z_k, w), torch.tensor([[[-2.0, 0.0], [-4.0, 0.0], [-6.0, 0.0]]]))
 
 
 def test_bilinear_score_module_uses_its_weight_initialised_in_the_unit_interval() -> None:
     score = BilinearScore(3)
-    assert score.weight.shape == (3, 3) and 0.0 <= score.weight.min() and score.weight.max() <= 1.0
-    z_a, z_k = torch.randn(4, 3), torch.randn(4, 3)
-    raw = z_a @ score.weight @ z_k.T
+    assert score.weight.shape == (1, 3, 3) and 0.0 <= score.weight.min() and score.weight.max() <= 1.0  # one seed
+    z_a, z_k = torch.randn(1, 4, 3), torch.randn(1, 4, 3)
+    raw = z_a @ score.weight @ z_k.mT
     torch.testing.assert_close(score(z_a, z_k), raw - raw.max(-1, keepdim=True).values)
 
 
 def test_info_nce_with_a_known_logit_matrix() -> None:
     logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
     by_hand = (-math.log(math.e**2 / (math.e**2 + 2)) - math.log(math.e / (math.e + 2)) + math.log(3)) / 3
-    assert info_nce(logits).item() == pytest.approx(by_hand)
-    assert info_nce(logits).item() == pytest.approx(F.cross_entropy(logits, torch.arange(3)).item())
+    assert info_nce(logits[None]).item() == pytest.approx(by_hand)  # one seed
+    assert info_nce(logits[None]).item() == pytest.approx(F.cross_entropy(logits, torch.arange(3)).item())
 
 
 def test_own_task_cross_entropy_picks_each_rows_own_task() -> None:
-    logits = torch.zeros(2, 3, 2)  # [T=2, B=3, T=2]
-    logits[1, 2] = torch.tensor([0.0, math.log(3.0)])  # task 1's own key 3x as likely: CE = log(4/3)
+    logits = torch.zeros(1, 2, 3, 2)  # [K=1, T=2, B=3, T=2]
+    logits[0, 1, 2] = torch.tensor([0.0, math.log(3.0)])  # task 1's own key 3x as likely: CE = log(4/3)
     ce = own_task_cross_entropy(logits)
-    assert ce.shape == (2, 3)
-    torch.testing.assert_close(ce[1, 2], torch.tensor(math.log(4 / 3)))
-    torch.testing.assert_close(ce[0], torch.full((3,), math.log(2.0)))
+    assert ce.shape == (1, 2, 3)
+    torch.testing.assert_close(ce[0, 1, 2], torch.tensor(math.log(4 / 3)))
+    torch.testing.assert_close(ce[0, 0], torch.full((3,), math.log(2.0)))
 
 
 def test_information_gain_is_the_drop_in_cross_entropy_by_hand() -> None:
     score = BilinearScore(2)
     with torch.no_grad():
-        score.weight.copy_(torch.eye(2))
-    keys = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-    z_prev = torch.zeros(2, 1, 2)  # no information: CE = log 2 for both tasks
-    z_new = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]])  # points at task 0's key
+        score.weight.copy_(torch.eye(2)[None])
+    keys = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])  # one seed
+    z_prev = torch.zeros(1, 2, 1, 2)  # no information: CE = log 2 for both tasks
+    z_new = torch.tensor([[[[1.0, 0.0]], [[1.0, 0.0]]]])  # points at task 0's key
     r = information_gain(score, z_prev, z_new, keys)
     # task 0: its own key now scores 1 against 0, CE = log(1 + e⁻¹); task 1 was pointed the wrong way, CE = log(1 + e)
     want = [[math.log(2.0) - math.log(1 + math.exp(-1))], [math.log(2.0) - math.log(1 + math.e)]]
-    torch.testing.assert_close(r, torch.tensor(want))
+    torch.testing.assert_close(r, torch.tensor([want]))
 
 
 def test_agent_contrastive_loss_is_ten_times_info_nce_against_the_key_encoder() -> None:
     agent = _agent()
     batch = _train_batch(agent)
-    z = agent.encode(batch.context)[1]
+    z = agent.encode(batch.context)[1]  # [1, T, Z]
     keys = agent.key_encoder.infer(context_features(batch.context_extra, True)).mean
-    expected = 10.0 * F.cross_entropy(z @ agent.score.weight @ keys.T, torch.arange(len(z)))
+    expected = 10.0 * F.cross_entropy(z[0] @ agent.score.weight[0] @ keys[0].T, torch.arange(z.shape[1]))
     assert agent.contrastive_losses(z, agent.keys(batch)).nce.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
@@ -143,17 +144,18 @@ def test_prefix_latents_equal_the_encoder_posterior_of_the_prefix_with_and_witho
     bottleneck: bool,
 ) -> None:
     agent = _agent({"algo.encoder.information_bottleneck": bottleneck})
-    ctx, new = torch.randn(2, 5, 7), torch.randn(2, 3, 7)  # point robot rows (s, a, r, s')
-    k = torch.tensor([[0, 2, 5], [1, 4, 3]])
+    ctx, new = torch.randn(1, 2, 5, 7), torch.randn(1, 2, 3, 7)  # one seed; point robot rows (s, a, r, s')
+    k = torch.tensor([[[0, 2, 5], [1, 4, 3]]])
     z_prev, z_new = agent.prefix_latents(ctx, new, k)
     with torch.no_grad():
         for t in range(2):
             for b in range(3):
-                n = int(k[t, b])
-                want_prev = agent.encoder.infer(ctx[t : t + 1, :n]).mean[0] if n else torch.zeros(agent.latent_dim)
-                want_new = agent.encoder.infer(torch.cat([ctx[t, :n], new[t, b : b + 1]])[None]).mean[0]
-                torch.testing.assert_close(z_prev[t, b], want_prev, rtol=1e-4, atol=1e-5)
-                torch.testing.assert_close(z_new[t, b], want_new, rtol=1e-4, atol=1e-5)
+                n = int(k[0, t, b])
+                prefix = ctx[:, t : t + 1, :n]
+                want_prev = agent.encoder.infer(prefix).mean[0, 0] if n else torch.zeros(agent.latent_dim)
+                want_new = agent.encoder.infer(torch.cat([ctx[0, t, :n], new[0, t, b : b + 1]])[None, None]).mean[0, 0]
+                torch.testing.assert_close(z_prev[0, t, b], want_prev, rtol=1e-4, atol=1e-5)
+                torch.testing.assert_close(z_new[0, t, b], want_new, rtol=1e-4, atol=1e-5)
 
 
 # ---- gradient routing ------------------------------------------------------------------------------
@@ -222,8 +224,9 @@ def test_pretraining_contrastive_step_lowers_the_contrastive_loss_on_a_fixed_bat
 
 
 def _policy_action(policy, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
+    """One seed's policy on obs [E, O] and z [E, Z]."""
     with torch.no_grad():
-        return policy(torch.cat([torch.as_tensor(obs), z], -1), deterministic=True).action.numpy()
+        return policy(torch.cat([torch.as_tensor(obs), z], -1)[None], deterministic=True).action[0].numpy()
 
 
 def test_exploration_policy_acts_for_the_first_explore_episodes_then_the_exploitation_policy() -> None:
@@ -234,15 +237,48 @@ def test_exploration_policy_acts_for_the_first_explore_episodes_then_the_exploit
         agent.act(obs, True), _policy_action(agent.explorer.policy, obs, torch.zeros(3, agent.latent_dim))
     )
     agent.observe(obs, agent.act(obs, True), np.ones(3, np.float32), obs + 0.1, np.ones(3, bool))
-    z_prev = agent.exploration_z()
+    z_prev = agent.exploration_z()[0]  # the one seed's [E, Z]
     assert z_prev.abs().sum() > 0  # the running posterior moved with the transition
     np.testing.assert_allclose(agent.act(obs, True), _policy_action(agent.explorer.policy, obs, z_prev))
     agent.end_episode(np.array([0, 1, 2]), infer=False)
     agent.end_episode(np.array([0, 1]), infer=True)  # slots 0, 1 finished two episodes, slot 2 one
     act = agent.act(obs, True)
-    np.testing.assert_allclose(act[:2], _policy_action(agent.policy, obs[:2], agent.z[:2]), rtol=1e-5)
-    z_2 = agent.exploration_z()[2:]
+    np.testing.assert_allclose(act[:2], _policy_action(agent.policy, obs[:2], agent.z[0, :2]), rtol=1e-5)
+    z_2 = agent.exploration_z()[0, 2:]
     np.testing.assert_allclose(act[2], _policy_action(agent.explorer.policy, obs[2:], z_2)[0], rtol=1e-5)
+
+
+def test_each_seed_of_a_batched_agent_explores_and_draws_acting_noise_as_alone() -> None:
+    # seed 0's slots finish their exploration episode after step 0, seed 1's keep exploring; at step 2
+    # only seed 0 acts (a lone seed 1 is not called then): a seed draws exploration noise only where it
+    # explores and acts, so each seed's actions and acting stream are those of its lone run
+    cfg = resolve("ccm", "point-robot", budget="smoke", overrides={"algo.explore_episodes": 1})
+    spec, e = get_method("ccm"), 2
+    obs = np.random.default_rng(0).normal(size=(2 * e, 2)).astype(np.float32)
+    acting_at = [{0, 1}, {0, 1}, {0}]  # the seeds with active slots at each step
+
+    def run(seeds: list[int]) -> tuple[list[np.ndarray], list[torch.Tensor]]:
+        agent = spec.build_seeds(cfg.algo, 2, 2, seeds, torch.device("cpu"))
+        agent.reset(len(seeds) * e, [torch.Generator().manual_seed(10 + s) for s in seeds])
+        rows = np.concatenate([np.arange(s * e, (s + 1) * e) for s in seeds])
+        acts = []
+        for step, acting in enumerate(acting_at):
+            active = np.repeat([s in acting for s in seeds], e)
+            if not active.any():
+                break  # a lone rollout stops when its slots are done
+            acts.append(agent.act(obs[rows], False, active))
+            agent.observe(obs[rows], acts[-1], np.ones(len(rows), np.float32), obs[rows] + 0.1, active)
+            if step == 0 and 0 in seeds:
+                agent.end_episode(np.arange(e), infer=True)  # seed 0's slots (the first e) stop exploring
+        assert agent.exploring().tolist() == [s != 0 for s in seeds for _ in range(e)]
+        return acts, [g.get_state() for g in agent._act_rngs]
+
+    together, together_rngs = run([0, 1])
+    for k in (0, 1):
+        alone, alone_rngs = run([k])
+        for step, a in enumerate(alone):
+            np.testing.assert_allclose(together[step][k * e : (k + 1) * e], a, atol=1e-5)
+        assert torch.equal(together_rngs[k], alone_rngs[0])
 
 
 def test_harness_posterior_conditioning_switches_a_slot_to_the_exploitation_policy() -> None:
@@ -261,9 +297,9 @@ def test_running_exploration_latent_is_the_posterior_mean_of_the_online_context(
         obs, act, nxt = (rng.normal(size=(2, 2)).astype(np.float32) for _ in range(3))
         agent.observe(obs, act, rng.normal(size=2).astype(np.float32), nxt, np.array([True, False]))
     with torch.no_grad():
-        want = agent.encoder.infer(torch.as_tensor(np.stack(agent._context[0]))[None]).mean[0]
-    torch.testing.assert_close(agent.exploration_z()[0], want, rtol=1e-4, atol=1e-6)
-    assert agent.exploration_z()[1].abs().sum() == 0  # slot 1 saw nothing: the prior mean
+        want = agent.encoder.infer(torch.as_tensor(np.stack(agent._context[0]))[None, None]).mean[0, 0]
+    torch.testing.assert_close(agent.exploration_z()[0, 0], want, rtol=1e-4, atol=1e-6)
+    assert agent.exploration_z()[0, 1].abs().sum() == 0  # slot 1 saw nothing: the prior mean
 
 
 # ---- config and checkpoints ------------------------------------------------------------------------
@@ -368,9 +404,9 @@ def test_the_intrinsic_reward_is_computed_in_fp32_under_bf16_autocast() -> None:
     agent = _agent()
     batch = _train_batch(agent)
     keys = agent.keys(batch)
-    state = agent.generator.get_state()
+    state = agent.generators[0].get_state()
     fp32 = agent.intrinsic_reward(batch, keys)
-    agent.generator.set_state(state)  # the same prefix lengths
+    agent.generators[0].set_state(state)  # the same prefix lengths
     with autocast(torch.device("cpu"), "bf16"):
         bf16 = agent.intrinsic_reward(batch, keys)
     assert fp32.r_int.abs().max() > 0

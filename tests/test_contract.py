@@ -64,9 +64,9 @@ def test_acting_api_shapes_and_action_range(method: str) -> None:
 @pytest.mark.parametrize("method", method_names())
 def test_one_training_iteration_updates_parameters(method: str) -> None:
     cfg, suite, agent = _build(method)
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer([cfg], [suite], agent)
     before = _params(agent).clone()
-    log = trainer.run_iteration(time.perf_counter)
+    [log] = trainer.run_iteration(time.perf_counter)
     trainer.close()
     assert log.env_steps > 0 and log.iteration == 1
     assert not torch.equal(before, _params(agent))
@@ -80,7 +80,7 @@ def test_one_training_iteration_updates_parameters(method: str) -> None:
 @pytest.mark.parametrize("method", method_names())
 def test_state_dict_round_trip_reproduces_actions(method: str) -> None:
     cfg, suite, agent = _build(method)
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer([cfg], [suite], agent)
     trainer.run_iteration(time.perf_counter)
     trainer.close()
     _, _, clone = _build(method)

@@ -35,7 +35,7 @@ def _trainer(method: str, env: str = "point-robot", **overrides):
     seed_torch_init(0)
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train", "cpu"))
     probe.close()
-    return make_trainer(cfg, suite, agent)
+    return make_trainer([cfg], [suite], agent)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -43,7 +43,7 @@ def test_every_tensor_of_a_training_iteration_names_its_device(method: str) -> N
     trainer = _trainer(method)
     try:
         with default_device_meta():
-            log = trainer.run_iteration(time.perf_counter)  # collection, updates and a meta-test
+            [log] = trainer.run_iteration(time.perf_counter)  # collection, updates and a meta-test
     finally:
         trainer.close()
     assert log.evals, "the iteration must include a meta-test"
@@ -56,7 +56,7 @@ def test_an_ml1_iteration_names_its_device_too(method: str) -> None:
     trainer = _trainer(method, "door-close")
     try:
         with default_device_meta():
-            log = trainer.run_iteration(time.perf_counter)
+            [log] = trainer.run_iteration(time.perf_counter)
     finally:
         trainer.close()
     assert log.evals
@@ -91,7 +91,7 @@ def test_the_same_seed_gives_identical_metrics_on_the_cpu(method: str) -> None:
     for _ in range(2):
         trainer = _trainer(method)
         try:
-            log = trainer.run_iteration(lambda: 0.0)
+            [log] = trainer.run_iteration(lambda: 0.0)
         finally:
             trainer.close()
         runs.append({k: v for k, v in log.metrics.items() if not k.startswith("time/")})
@@ -155,7 +155,7 @@ def test_a_bf16_iteration_trains_fp32_weights_with_finite_losses() -> None:
     trainer = _trainer("metacard")
     trainer.cfg = resolve("metacard", "point-robot", budget="smoke", precision="bf16")
     try:
-        log = trainer.run_iteration(time.perf_counter)
+        [log] = trainer.run_iteration(time.perf_counter)
     finally:
         trainer.close()
     assert all(p.dtype == torch.float32 for p in trainer.agent.critic.parameters())

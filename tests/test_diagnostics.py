@@ -67,7 +67,7 @@ class _Uniform:
     def reset(self, n: int, generator: torch.Generator) -> None:
         self.n = n
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
         return self.rng.uniform(-1, 1, (obs.shape[0], self.act_dim)).astype(np.float32)
 
     def observe(self, *args: object) -> None: ...
@@ -103,16 +103,17 @@ def test_offpolicy_iteration_logs_the_diagnostics() -> None:
     suite = make_suite("point-robot", 0, cfg.suite)
     probe = suite.make_env()
     agent = get_method("pearl").build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train"))
-    trainer = make_trainer(cfg, suite, agent)
-    m = trainer.run_iteration(lambda: 0.0).metrics
+    trainer = make_trainer([cfg], [suite], agent)
+    m = trainer.run_iteration(lambda: 0.0)[0].metrics
     trainer.close()
     for key in ("train/alpha", "train/log_pi_mean", "train/q_mean", "train/kl", "train/posterior_std_mean"):
         assert np.isfinite(m[key]), key
     # the replayed data's scaled discounted return, recomputed from the buffers by hand
     scale, gamma = cfg.algo.sac.reward_scale, cfg.algo.sac.discount
     per_task = []
-    for t in range(trainer.rl_buffer.num_tasks):
-        rew = trainer.rl_buffer.rows(t)["rew"][:, 0]
+    buffer = trainer.seeds[0].rl_buffer
+    for t in range(buffer.num_tasks):
+        rew = buffer.rows(t)["rew"][:, 0]
         lengths = [cfg.horizon] * (len(rew) // cfg.horizon)  # toy episodes never terminate early
         per_task.append(returns_to_go(scale * rew, lengths, gamma).mean())
     assert m["diag/replay_return"] == pytest.approx(np.mean(per_task), rel=1e-6)

@@ -40,22 +40,24 @@ def transitions(rng: np.random.Generator, tasks: int, n: int) -> TransitionBatch
 
 
 def batch_for(agent: MetaCARDAgent, seed: int = 0) -> TrainBatch:
+    """One seed's batch with the seed axis [1, ...] the agent trains on."""
     spec, rng = agent.data_spec, np.random.default_rng(seed)
-    return TrainBatch(
-        np.arange(spec.meta_batch),
+    batch = TrainBatch(
+        torch.arange(spec.meta_batch),
         transitions(rng, spec.meta_batch, spec.context_size),
         transitions(rng, spec.meta_batch, spec.batch_size),
     )
+    return TrainBatch.stack([batch])
 
 
 def reached_groups(agent: MetaCARDAgent, loss: torch.Tensor) -> set[str]:
-    """Groups with a non-zero gradient after a plain ``backward`` of ``loss`` alone."""
+    """Groups with a non-zero gradient after a plain ``backward`` of ``loss`` alone (per seed [K], summed)."""
     groups = agent.param_groups()
     for params in groups.values():
         for p in params:
             p.grad = None
     if loss.requires_grad:
-        loss.backward(retain_graph=True)
+        loss.sum().backward(retain_graph=True)
     return {n for n, ps in groups.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)}
 
 
@@ -117,7 +119,7 @@ def twin(agent: MetaCARDAgent, **overrides: object) -> MetaCARDAgent:
 
 
 def grads(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> list[torch.Tensor]:
-    out = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    out = torch.autograd.grad(loss.sum(), params, retain_graph=True, allow_unused=True)
     return [torch.zeros_like(p) if g is None else g for g, p in zip(out, params)]
 
 

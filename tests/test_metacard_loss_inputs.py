@@ -18,7 +18,7 @@ from torch import Tensor
 from harness.config import resolve
 from metacard.agent import GRAD_TERMS, METHOD, MetaCARDAgent
 from metacard.core.encoders import context_features
-from metacard.core.types import TrainBatch, TransitionBatch
+from metacard.core.types import Belief, TrainBatch, TransitionBatch
 
 OBS, ACT = 2, 2
 
@@ -51,7 +51,7 @@ def twin(agent: MetaCARDAgent) -> MetaCARDAgent:
 
 def hand_batch(agent: MetaCARDAgent) -> TrainBatch:
     """Transitions where every input matters: s' far from s, rewards of both signs and unlike φᵀw,
-    a quarter of the RL rows terminal (so the (1 − d) mask and γ both show)."""
+    a quarter of the RL rows terminal (so the (1 − d) mask and γ both show); one seed, [1, T, *]."""
     spec = agent.data_spec
     t, b, n = spec.meta_batch, spec.batch_size, spec.context_size
 
@@ -69,22 +69,28 @@ def hand_batch(agent: MetaCARDAgent) -> TrainBatch:
             }
         )
 
-    return TrainBatch(np.arange(t), part(n, 0.0), part(b, 1.0))
+    return TrainBatch.stack([TrainBatch(torch.arange(t), part(n, 0.0), part(b, 1.0))])
+
+
+def lone(net: torch.nn.Module, x: Tensor) -> Tensor:
+    """A network with a seed axis applied to one seed's tensor without it: [*, in] -> [*, out]."""
+    return net(x[None])[0]
 
 
 def rebuild(agent: MetaCARDAgent, batch: TrainBatch) -> dict[str, Tensor]:
-    """Every loss of one step from the networks alone, on [T, B, *] tensors, consuming the agent's
-    generator in the same order as a step does (z, then a' ~ π(s', z̄), then ã ~ π(s, z̄))."""
+    """Every loss of one step from the networks alone, on the one seed's [T, B, *] tensors, consuming the
+    agent's generator in the same order as a step does (z, then a' ~ π(s', z̄), then ã ~ π(s, z̄))."""
     cfg, critic, policy = agent.cfg, agent.critic, agent.policy
     c, gamma, lam, beta = cfg.sac.reward_scale, cfg.sac.discount, cfg.lam, cfg.beta
-    rl = batch.rl  # [T, B, *]
+    rl = TransitionBatch(**{k: v[0] for k, v in vars(batch.rl).items()})  # seed 0: [T, B, *]
     t, b = rl.obs.shape[:2]
 
     belief = agent.encoder.infer(context_features(batch.context, use_next_obs=True))  # Eq. 2: c = (s, a, r, s')
-    z_task = belief.mean + belief.var.sqrt() * torch.randn(belief.mean.shape, generator=agent.generator)
+    belief = Belief(belief.mean[0], belief.var[0])  # [T, Z]
+    z_task = belief.mean + belief.var.sqrt() * torch.randn(belief.mean.shape, generator=agent.generators[0])
     z = z_task[:, None, :].expand(t, b, -1)  # [T, B, Z]
     z_bar = z.detach()
-    w = critic.w(z_task)[:, None, :].expand(t, b, -1)  # w(z) [T, B, D]
+    w = lone(critic.w, z_task)[:, None, :].expand(t, b, -1)  # w(z) [T, B, D]
     w_bar = w.detach()
     r = c * rl.rew  # the scaled reward everywhere
     not_done = 1.0 - rl.terminated
@@ -96,24 +102,24 @@ def rebuild(agent: MetaCARDAgent, batch: TrainBatch) -> dict[str, Tensor]:
         return x.reshape(*x.shape[:-2], t, b, x.shape[-1])
 
     def heads(net: torch.nn.Module, *inputs: Tensor) -> Tensor:  # the twin ψ ensemble takes [T*B, *] rows
-        return unflat(net(flat(torch.cat(inputs, -1))))  # [2, T, B, D]
+        return unflat(lone(net, flat(torch.cat(inputs, -1))))  # [2, T, B, D]
 
     if cfg.phi_uses_z:  # Eqs. 5–8 with φ(x, z)
-        phi_s = critic.phi(torch.cat([rl.obs, z], -1))
-        phi_next = critic.phi(torch.cat([rl.next_obs, z], -1))  # φ(s', z)
-        f_pred = critic.forward_model(torch.cat([phi_s, rl.act], -1))  # f(φ(s, z), a)
-        a_pred = critic.inverse_model(torch.cat([phi_s, phi_next], -1))  # h(φ(s, z), φ(s', z))
+        phi_s = lone(critic.phi, torch.cat([rl.obs, z], -1))
+        phi_next = lone(critic.phi, torch.cat([rl.next_obs, z], -1))  # φ(s', z)
+        f_pred = lone(critic.forward_model, torch.cat([phi_s, rl.act], -1))  # f(φ(s, z), a)
+        a_pred = lone(critic.inverse_model, torch.cat([phi_s, phi_next], -1))  # h(φ(s, z), φ(s', z))
         l_aux = ((f_pred - phi_next).abs().sum(-1) + (a_pred - rl.act).abs().sum(-1)).mean()
     else:  # the paper's φ(s, a, s') for reward-only families
-        phi_next = critic.phi(torch.cat([rl.obs, rl.act, rl.next_obs], -1))
+        phi_next = lone(critic.phi, torch.cat([rl.obs, rl.act, rl.next_obs], -1))
         l_aux = torch.zeros(())
     l_r = (0.5 * (r - (phi_next * w).sum(-1, keepdim=True)) ** 2).mean()
     l_dyn = l_r + lam * l_aux
 
     alpha = agent.log_alpha.exp()
     with torch.no_grad():
-        pi_next = policy(flat(torch.cat([rl.next_obs, z_bar], -1)), generator=agent.generator)  # a' ~ π(s', z̄)
-        a_next = unflat(pi_next.action)
+        pi_next = policy(flat(torch.cat([rl.next_obs, z_bar], -1))[None], generators=agent.generators)  # a' ~ π(s', z̄)
+        a_next = unflat(pi_next.action[0])
         psi_next = heads(critic.psi_target, rl.next_obs, a_next, z_bar)  # ψ̄ [2, T, B, D]
         q_next = (psi_next * w_bar).sum(-1)  # [2, T, B]
         low = (q_next[1] < q_next[0]).unsqueeze(-1)  # the head with the smaller ψ̄ᵀw(z̄) (first on ties)
@@ -132,10 +138,10 @@ def rebuild(agent: MetaCARDAgent, batch: TrainBatch) -> dict[str, Tensor]:
         card_r, card_psi = l_r / c**2, ((psi - psi_hat) * w_bar).sum(-1).abs().mean((1, 2)).sum() / c
     l_card = card_r + card_psi
 
-    pi = policy(flat(torch.cat([rl.obs, z_bar], -1)), generator=agent.generator)  # ã ~ π(s, z̄)
-    a_new = unflat(pi.action)
+    pi = policy(flat(torch.cat([rl.obs, z_bar], -1))[None], generators=agent.generators)  # ã ~ π(s, z̄)
+    a_new = unflat(pi.action[0])
     q_new = (heads(critic.psi_net, rl.obs, a_new, z_bar) * w_bar).sum(-1).min(0).values
-    log_pi = unflat(pi.log_prob).squeeze(-1)
+    log_pi = unflat(pi.log_prob[0]).squeeze(-1)
     reg = cfg.sac.policy_mean_reg * pi.mean.pow(2).mean() + cfg.sac.policy_std_reg * pi.log_std.pow(2).mean()
     l_actor = (alpha.detach() * log_pi - q_new).mean() + reg
     l_temp = -(agent.log_alpha * (log_pi.detach() - ACT)).mean()  # target entropy −|A|

@@ -18,8 +18,10 @@ from metacard.losses import (
     min_q,
     q_target,
     q_values,
+    reduce_kl,
     reward_loss,
     reward_q_target,
+    scale_free_card_terms,
 )
 
 
@@ -113,6 +115,45 @@ def test_actor_loss_is_entropy_regularised_negative_q_plus_rlkit_regularisers_eq
     assert actor_loss(pi, t([[2.0], [1.0]]), 0.5, 0.1, 0.2).item() == pytest.approx(-1.475)
 
 
+def test_every_loss_on_a_seed_axis_gives_each_seeds_value_alone() -> None:
+    # rank polymorphism: inputs with a leading seed axis [K, ...] give one value per seed, seed k's
+    # being the value of its own inputs without the axis
+    g = torch.Generator().manual_seed(3)
+    k, h, b, d, a, tasks = 3, 2, 5, 4, 2, 3
+    shapes = {"phi": (b, d), "w": (b, d), "rew": (b, 1), "psi": (h, b, d), "psi_next": (h, b, d), "act": (b, a)}
+    x = {name: torch.randn(k, *shape, generator=g) for name, shape in shapes.items()}
+    x |= {"done": (torch.rand(k, b, 1, generator=g) < 0.5).float(), "kl": torch.rand(k, tasks, generator=g)}
+    x |= {"l_r": torch.rand(k, generator=g), "l_card": torch.rand(k, generator=g)}
+    x |= {"log_prob": torch.randn(k, b, 1, generator=g), "mean": torch.randn(k, b, a, generator=g)}
+    x |= {"alpha": torch.tensor([0.5, 1.0, 2.0])[:, None, None]}  # α per seed [K, 1, 1], as the agent passes it
+    x["psi_hat"] = csf_target(x["phi"], x["done"], x["psi_next"], x["w"], 0.9)
+
+    def pi(x: dict[str, torch.Tensor]) -> PolicyOutput:
+        return PolicyOutput(action=x["act"].tanh(), log_prob=x["log_prob"], mean=x["mean"], log_std=x["act"])
+
+    cases = {
+        "reward_loss": lambda x: reward_loss(x["phi"], x["w"], x["rew"]),
+        "auxiliary_loss": lambda x: auxiliary_loss(x["phi"], x["w"], x["act"], x["mean"]),
+        "q_values": lambda x: q_values(x["psi"], x["w"]),
+        "min_q": lambda x: min_q(x["psi"], x["w"]),
+        "csf_target": lambda x: csf_target(x["phi"], x["done"], x["psi_next"], x["w"], 0.9),
+        "q_target": lambda x: q_target(x["psi_hat"], x["w"], x["rew"]),
+        "critic_loss": lambda x: critic_loss(q_values(x["psi"], x["w"]), x["rew"]),
+        "card_loss": lambda x: card_loss(x["l_r"], x["psi"], x["psi_hat"]),
+        "scale_free_card_terms": lambda x: torch.stack(
+            scale_free_card_terms(x["l_r"], x["psi"], x["psi_hat"], x["w"], 3.0), -1
+        ),
+        "reward_q_target": lambda x: reward_q_target(x["rew"], x["done"], x["psi_next"], x["w"], 0.9),
+        "encoder_loss": lambda x: encoder_loss(x["l_r"], x["kl"], x["l_card"], 0.1, 0.01),
+        "reduce_kl_mean": lambda x: reduce_kl(x["kl"], "mean"),
+        "actor_loss": lambda x: actor_loss(pi(x), x["rew"], x["alpha"], 0.1, 0.2),
+    }
+    for name, loss in cases.items():
+        batched = loss(x)
+        for i in range(k):
+            torch.testing.assert_close(batched[i], loss({n: v[i] for n, v in x.items()}), msg=name)
+
+
 @pytest.fixture(params=[True, False], ids=["phi(s,z)", "phi(s,a,s')"])
 def critic(request: pytest.FixtureRequest) -> ContextAwareCritic:
     torch.manual_seed(0)
@@ -121,17 +162,17 @@ def critic(request: pytest.FixtureRequest) -> ContextAwareCritic:
 
 def test_critic_q_equals_psi_dot_reward_weights(critic: ContextAwareCritic) -> None:
     g = torch.Generator().manual_seed(1)
-    obs, act, z = torch.randn(5, 3, generator=g), torch.randn(5, 2, generator=g), torch.randn(5, 4, generator=g)
+    obs, act, z = (torch.randn(1, 5, dim, generator=g) for dim in (3, 2, 4))  # [K=1, B=5, *]
     psi, w = critic.psi(obs, act, z), critic.reward_weights(z)
-    assert psi.shape == (2, 5, 6) and w.shape == (5, 6)
+    assert psi.shape == (1, 2, 5, 6) and w.shape == (1, 5, 6)
     q = critic.q(obs, act, z)
-    assert q.shape == (2, 5, 1)
-    torch.testing.assert_close(q, (psi * w).sum(-1, keepdim=True))
+    assert q.shape == (1, 2, 5, 1)
+    torch.testing.assert_close(q, (psi * w.unsqueeze(-3)).sum(-1, keepdim=True))
 
 
 def test_scaling_reward_weights_by_c_scales_q_by_c(critic: ContextAwareCritic) -> None:
     g = torch.Generator().manual_seed(2)
-    obs, act, z = torch.randn(5, 3, generator=g), torch.randn(5, 2, generator=g), torch.randn(5, 4, generator=g)
+    obs, act, z = (torch.randn(1, 5, dim, generator=g) for dim in (3, 2, 4))  # [K=1, B=5, *]
     q = critic.q(obs, act, z)
     with torch.no_grad():  # w's output layer is linear: scaling it scales w(z) by c
         critic.w.last.weight.mul_(-3.0)

@@ -36,7 +36,7 @@ def _build(method: str, env: str = "point-robot", seed: int = 0, **overrides):
     seed_torch_init(seed)
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
     probe.close()
-    return make_trainer(cfg, suite, agent)
+    return make_trainer([cfg], [suite], agent)
 
 
 def _metrics(log) -> dict[str, float]:
@@ -93,18 +93,18 @@ def test_same_seed_gives_identical_metrics(method: str) -> None:
     runs = []
     for _ in range(2):
         trainer = _build(method)
-        runs.append([_metrics(trainer.run_iteration(time.perf_counter)) for _ in range(2)])
+        runs.append([_metrics(trainer.run_iteration(time.perf_counter)[0]) for _ in range(2)])
         trainer.close()
     assert runs[0] == runs[1]
     other = _build(method, seed=1)
-    assert _metrics(other.run_iteration(time.perf_counter)) != runs[0][0]
+    assert _metrics(other.run_iteration(time.perf_counter)[0]) != runs[0][0]
     other.close()
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_resume_from_a_checkpoint_is_bit_identical(method: str, tmp_path: Path) -> None:
     straight = _build(method)
-    expected = [_metrics(straight.run_iteration(time.perf_counter)) for _ in range(3)]
+    expected = [_metrics(straight.run_iteration(time.perf_counter)[0]) for _ in range(3)]
     straight.close()
     first = _build(method)
     first.run_iteration(time.perf_counter)
@@ -114,7 +114,7 @@ def test_resume_from_a_checkpoint_is_bit_identical(method: str, tmp_path: Path) 
     resumed = _build(method)  # a fresh process: new agent, new envs, then the checkpoint
     resumed.load_state_dict(checkpoint.load(tmp_path / "ck.pt")[1])
     assert resumed.iteration == 1
-    got = [_metrics(resumed.run_iteration(time.perf_counter)) for _ in range(2)]
+    got = [_metrics(resumed.run_iteration(time.perf_counter)[0]) for _ in range(2)]
     resumed.close()
     assert got == expected[1:]
 
@@ -152,7 +152,7 @@ def test_the_loop_streams_live_on_the_agents_device_and_metrics_come_back_in_one
     trainer = _build(method)
     assert {trainer.generators[n].device for n in TORCH_STREAMS} == {trainer.agent.device}
     with host_reads() as calls:
-        log = trainer.run_iteration(time.perf_counter)
+        [log] = trainer.run_iteration(time.perf_counter)
     trainer.close()
     learn_fetches = [c for c in calls if c.startswith("device.py")]
     assert [c.split()[-1] for c in learn_fetches] == ["cpu", "tolist"]  # fetch_means: all of learn's statistics
@@ -173,7 +173,7 @@ def test_a_generator_state_from_another_device_type_resumes_deterministically(me
     for _ in range(2):
         resumed = _build(method)
         resumed.load_state_dict(copy.deepcopy(state))  # Adam steps the loaded tensors in place
-        runs.append(_metrics(resumed.run_iteration(time.perf_counter)))
+        runs.append(_metrics(resumed.run_iteration(time.perf_counter)[0]))
         resumed.close()
     assert runs[0] == runs[1]
 

@@ -41,7 +41,7 @@ def bandit_score(method: str, seed: int = 0) -> BanditScore:
     probe = suite.make_env()
     seed_torch_init(seed)
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
-    trainer = make_trainer(cfg, suite, agent)
+    trainer = make_trainer([cfg], [suite], agent)
     protocol = dataclasses.replace(cfg.protocol, num_trials=10)
 
     def score():

@@ -38,11 +38,12 @@ def agent():
 
 def _train_batch(agent) -> TrainBatch:
     spec = agent.data_spec
-    return TrainBatch(
-        np.arange(spec.meta_batch),
+    one_seed = TrainBatch(
+        torch.arange(spec.meta_batch),
         _batch(spec.meta_batch, spec.context_size, 2, 2),
         _batch(spec.meta_batch, spec.batch_size, 2, 2, seed=1),
     )
+    return TrainBatch.stack([one_seed])  # the seed axis, K = 1
 
 
 def _reached(agent, loss: torch.Tensor) -> set[str]:
@@ -124,12 +125,14 @@ def test_learned_temperature_trains_only_log_alpha_and_scales_the_entropy_terms(
 
 
 def assert_update_reads_nothing_back(agent, batch: TrainBatch) -> dict:
-    """One update makes no host read and returns 0-dim tensors without gradient (or config floats)."""
+    """One update makes no host read and returns one value per seed [K] without gradient (or config floats)."""
     with host_reads() as calls:
         stats = agent.update(batch)
     assert calls == []
+    k_seeds = batch.task_ids.shape[0]
     for k, v in stats.items():
-        assert isinstance(v, float) or (isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad), k
+        is_per_seed = isinstance(v, torch.Tensor) and v.shape == (k_seeds,) and not v.requires_grad
+        assert isinstance(v, float) or is_per_seed, k
     return stats
 
 
@@ -204,12 +207,12 @@ def test_a_generator_state_from_another_device_type_is_reseeded_not_refused() ->
     agent = _fresh_agent()
     agent.update(_train_batch(agent))
     state = agent.state_dict()
-    state["generator"] = torch.arange(16, dtype=torch.uint8)  # the size of a CUDA (Philox) generator state
+    state["generators"] = [torch.arange(16, dtype=torch.uint8)]  # the size of a CUDA (Philox) generator state
     draws = []
     for _ in range(2):
         clone = _fresh_agent({"algo.sac.discount": 0.9})
         clone.load_state_dict(state)
-        draws.append(torch.randn(4, generator=clone.generator))
+        draws.append(torch.randn(4, generator=clone.generators[0]))
         for a, b in zip(agent.qf.parameters(), clone.qf.parameters(), strict=True):
             assert torch.equal(a, b)
     torch.testing.assert_close(draws[0], draws[1], rtol=0, atol=0)  # determined by the checkpoint

@@ -30,7 +30,7 @@ class ScriptedAgent:
         self.steps = np.zeros(num_envs, int)
         self.calls.append(("reset", (num_envs,), False))
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
         return np.where(self.inferred[:, None], np.array([[1.0, 0.0]]), 0.0).astype(np.float32)
 
     def observe(self, obs, act, rew, next_obs, active) -> None:  # noqa: ANN001

@@ -31,7 +31,8 @@ def test_memoryless_rows_ignore_the_context(method: str) -> None:
     for ctx in (ctx_a, ctx_b):  # same seed, same RL batch, different contexts: identical updates
         torch.manual_seed(0)  # network initialisation
         agent = get_method(method).build(cfg.algo, obs_dim, 2, torch.Generator().manual_seed(0))
-        stats = {k: float(v) for k, v in agent.update(TrainBatch(np.arange(d.meta_batch), ctx, rl)).items()}
+        batch = TrainBatch.stack([TrainBatch(torch.arange(d.meta_batch), ctx, rl)])
+        stats = {k: float(v) for k, v in agent.update(batch).items()}
         losses.append(stats)
         assert all(p.grad is None for p in agent.encoder.parameters())
         assert stats["loss/kl"] == 0.0 and "kl" not in stats
@@ -71,11 +72,12 @@ def _memoryless(method: str):
     cfg = resolve(method, "point-robot", budget="smoke")
     obs_dim = make_suite("point-robot", 0, cfg.suite).make_env().obs_dim
     d = cfg.algo.data
-    batch = TrainBatch(
+    one_seed = TrainBatch(
         torch.arange(d.meta_batch),
         random_transitions(d.meta_batch, d.context_size, obs_dim, 2, seed=1),
         random_transitions(d.meta_batch, d.batch_size, obs_dim, 2, seed=0),
     )
+    batch = TrainBatch.stack([one_seed])
 
     def build():
         torch.manual_seed(0)

@@ -43,7 +43,7 @@ def _trainer(method: str = "rl2", env: str = "point-robot", **overrides):
     from harness.registry import get_method
 
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
-    return cfg, suite, agent, make_trainer(cfg, suite, agent)
+    return cfg, suite, agent, make_trainer([cfg], [suite], agent)
 
 
 def test_hidden_state_is_kept_across_episodes_and_reset_at_a_new_task() -> None:

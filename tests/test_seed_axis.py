@@ -20,10 +20,12 @@ SEED_AXIS_METHODS = ("pearl", "sac", "oracle", "metacard", "sfc", "ccm")
 SEEDS = (0, 1, 2)
 TOL = 1e-5
 UPDATES = 3
+OVERRIDES = {"ccm": {"algo.pretrain_steps": 1}}
+"""CCM pre-trains for its first updates (5 at the smoke budget): one pre-training update, then RL updates."""
 
 
 def _setup(method: str, overrides: dict | None = None):
-    cfg = resolve(method, "point-robot", budget="smoke", overrides=overrides or {})
+    cfg = resolve(method, "point-robot", budget="smoke", overrides=overrides or OVERRIDES.get(method, {}))
     obs_dim = make_suite("point-robot", 0, cfg.suite).make_env().obs_dim
     return get_method(method), cfg, obs_dim
 
@@ -63,7 +65,7 @@ def _train(agent, batches_per_update: list[list[TrainBatch]]) -> list[dict[str, 
 
 def _data(method: str, data_seeds: list[int]) -> list[list[TrainBatch]]:
     spec, cfg, obs_dim = _setup(method)
-    data = cfg.algo.data.spec()
+    data = spec.build(cfg.algo, obs_dim, 2, torch.Generator()).data_spec  # what the method asks for (CCM: two draws)
     return [[seed_batch(data, obs_dim, 2, 100 * u + s) for s in data_seeds] for u in range(UPDATES)]
 
 
@@ -81,7 +83,9 @@ def test_each_seed_of_a_batched_agent_equals_that_seed_run_alone(method: str) ->
         for step, (got, want) in enumerate(zip(stats, alone_stats, strict=True)):
             assert got.keys() == want.keys()
             for name in want:
-                torch.testing.assert_close(got[name][k], want[name][0], atol=TOL, rtol=TOL, msg=f"{name}, update {step}")
+                torch.testing.assert_close(
+                    got[name][k], want[name][0], atol=TOL, rtol=TOL, msg=f"{name}, update {step}"
+                )
         for name, p in _nets(alone).items():
             torch.testing.assert_close(params[name][k], p[0], atol=TOL, rtol=TOL, msg=name)
 

@@ -38,7 +38,8 @@ def _train_batch(agent, terminal_every: int = 0) -> TrainBatch:
         term = torch.zeros_like(rl.terminated)
         term[:, ::terminal_every] = 1.0
         rl = dataclasses.replace(rl, terminated=term)
-    return TrainBatch(np.arange(spec.meta_batch), _batch(spec.meta_batch, spec.context_size, 2, 2), rl)
+    one_seed = TrainBatch(torch.arange(spec.meta_batch), _batch(spec.meta_batch, spec.context_size, 2, 2), rl)
+    return TrainBatch.stack([one_seed])  # the seed axis, K = 1
 
 
 def _reached(agent, loss: torch.Tensor) -> set[str]:
@@ -88,7 +89,7 @@ class _Constant(nn.Module):
         self.dummy = nn.Parameter(torch.zeros(()))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.value.expand(x.shape[0], -1) + 0.0 * self.dummy
+        return self.value.expand(*x.shape[:-1], -1) + 0.0 * self.dummy
 
 
 def test_agent_sf_loss_uses_phi_as_cumulant_and_the_target_network_at_the_next_state() -> None:

@@ -42,7 +42,7 @@ class StillAgent:
     def reset(self, num_envs: int, generator: torch.Generator) -> None:
         self.num_envs = num_envs
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
         return np.zeros((obs.shape[0], self.act_dim), np.float32)
 
     def observe(self, obs, act, rew, next_obs, active) -> None:  # noqa: ANN001

@@ -55,7 +55,7 @@ def _trainer(env: str = "point-robot", **overrides):
     probe = suite.make_env()
     seed_torch_init(0)
     agent = get_method("varibad").build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
-    return cfg, suite, agent, make_trainer(cfg, suite, agent)
+    return cfg, suite, agent, make_trainer([cfg], [suite], agent)
 
 
 def _random_trials(n: int = 3, length: int = 6, seed: int = 0) -> TrialBatch:

@@ -97,11 +97,22 @@ class SetEncoderAgent:
         self._context: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
         self.z = self.encoder.prior(self._slots_per_seed).sample(self._act_rngs)  # [K, E, Z]
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
+        """Actions for all K × E slots in one policy call; a seed with no ``active`` slot draws no noise."""
+        rngs = self.drawing_rngs(active)
         with torch.inference_mode():
             o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(*self.z.shape[:2], -1)
-            a = self.policy.act(torch.cat([o, self.z], dim=-1), deterministic=deterministic, generators=self._act_rngs)
+            a = self.policy.act(torch.cat([o, self.z], dim=-1), deterministic=deterministic, generators=rngs)
             return a.flatten(0, 1).cpu().numpy()
+
+    def drawing_rngs(self, *slot_masks: np.ndarray | None) -> list[torch.Generator | None]:
+        """Each seed's acting generator if, for every mask [K × E] given, some slot of the seed is set, else
+        None (the seed draws nothing: its stream advances as in a lone run, where those draws never happen)."""
+        drawing = np.ones(self.num_seeds, bool)
+        for mask in slot_masks:
+            if mask is not None:
+                drawing &= np.asarray(mask).reshape(self.num_seeds, -1).any(axis=1)
+        return [g if on else None for g, on in zip(self._act_rngs, drawing, strict=True)]
 
     def observe(
         self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, active: np.ndarray

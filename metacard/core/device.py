@@ -4,8 +4,9 @@ The contract every method follows (docs/device.md):
 - an agent's device is its training generator's (``generator.device``): networks are initialised
   on the CPU from the seeded default generator, so every device starts from the same weights, and
   then moved; every tensor an agent makes names ``device=`` explicitly;
-- ``update``/``learn`` return 0-dim tensors (or Python floats for config constants) and never read
-  a value back to the host; the loop sums them over an iteration and fetches once (`fetch_means`);
+- ``update`` returns [K] tensors (one value per seed; ``learn``, of the one-seed on-policy agents,
+  0-dim ones), or Python floats for config constants, and never reads a value back to the host; the
+  loop sums them over an iteration and fetches once (`fetch_seed_means`);
 - the precision is applied by the loop around the update (`autocast`), not by the methods.
 """
 
@@ -69,12 +70,23 @@ def add_stats(sums: dict[str, Tensor | float], stats: Mapping[str, Tensor | floa
 
 
 def fetch_means(sums: Mapping[str, Tensor | float], n: int, prefix: str = "") -> dict[str, float]:
-    """``sums / n`` as Python floats, with one device→host copy for all tensor entries together."""
+    """``sums / n`` of one seed's statistics (0-dim or [1] tensors) as Python floats, with one copy."""
+    return fetch_seed_means(sums, n, 1, prefix)[0]
+
+
+def fetch_seed_means(
+    sums: Mapping[str, Tensor | float], n: int, num_seeds: int, prefix: str = ""
+) -> list[dict[str, float]]:
+    """``sums / n`` per seed: tensor entries are [K] (one value per seed; 0-dim for one seed), floats are
+    shared config constants. One device→host copy for all tensor entries together."""
     names = [k for k, v in sums.items() if isinstance(v, Tensor)]
-    out = {f"{prefix}{k}": float(v) / n for k, v in sums.items() if not isinstance(v, Tensor)}
+    shared = {f"{prefix}{k}": float(v) / n for k, v in sums.items() if not isinstance(v, Tensor)}
+    out = [dict(shared) for _ in range(num_seeds)]
     if names:
-        values = torch.stack([sums[k].reshape(()) for k in names]).cpu().tolist()  # the iteration's one sync
-        out.update({f"{prefix}{k}": v / n for k, v in zip(names, values, strict=True)})
+        values = torch.stack([sums[k].reshape(num_seeds) for k in names]).cpu().tolist()  # the iteration's one sync
+        for name, per_seed in zip(names, values, strict=True):
+            for k, v in enumerate(per_seed):
+                out[k][f"{prefix}{name}"] = v / n
     return out
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -92,7 +93,9 @@ class EnsembleMLP(nn.Module):
             bound = 3e-3 if last else 1.0 / math.sqrt(a)
             w = torch.empty(1, num_heads, a, b).uniform_(-bound, bound)
             bias = (
-                torch.empty(1, num_heads, 1, b).uniform_(-bound, bound) if last else torch.full((1, num_heads, 1, b), 0.1)
+                torch.empty(1, num_heads, 1, b).uniform_(-bound, bound)
+                if last
+                else torch.full((1, num_heads, 1, b), 0.1)
             )
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(bias))
@@ -132,7 +135,7 @@ class TanhGaussianPolicy(nn.Module):
         self.log_std_head = SeedLinear.from_linear(log_std_head)
 
     def _pre_tanh(
-        self, x: Tensor, deterministic: bool, generators: Generators | None
+        self, x: Tensor, deterministic: bool, generators: Sequence[torch.Generator | None] | None
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(u, mean, log_std, std): the pre-tanh sample, or the mean when ``deterministic``; x [K, B, in]."""
         h = self.net.trunk(x)
@@ -146,7 +149,9 @@ class TanhGaussianPolicy(nn.Module):
         eps = seeds.randn(mean.shape[1:], generators, mean.dtype, mean.device)
         return mean + std * eps, mean, log_std, std
 
-    def act(self, x: Tensor, deterministic: bool = False, generators: Generators | None = None) -> Tensor:
+    def act(
+        self, x: Tensor, deterministic: bool = False, generators: Sequence[torch.Generator | None] | None = None
+    ) -> Tensor:
         """The action alone, with the same draw as ``forward`` (acting needs no log-probability)."""
         return torch.tanh(self._pre_tanh(x, deterministic, generators)[0])
 

@@ -22,15 +22,15 @@ class ContextEncoder(Protocol):
 
     latent_dim: int
 
-    def prior(self, num_tasks: int) -> Belief:
-        """The prior belief p(z) for ``num_tasks`` task slots."""
+    def prior(self, num_tasks: int, num_seeds: int | None = None) -> Belief:
+        """The prior belief p(z) [K, T, Z] for ``num_tasks`` task slots of each seed."""
 
-    def infer(self, context: Tensor) -> Belief:
-        """Posterior from context features [T, N, C]; differentiable (training)."""
+    def infer(self, context: Tensor, seed: int | None = None) -> Belief:
+        """Posterior [K, T, Z] from context features [K, T, N, C] (or one seed's [1, T, N, C]); differentiable."""
 
 
 class Critic(Protocol):
-    """SAC-family critic: ``q(obs, act, z) -> [heads, B, 1]``."""
+    """SAC-family critic: ``q(obs, act, z) -> [K, heads, B, 1]``."""
 
     num_heads: int
 
@@ -38,15 +38,15 @@ class Critic(Protocol):
 
 
 class SuccessorFeatureCritic(Critic, Protocol):
-    """A critic factored as Q = ψᵀw: ``q == (psi * reward_weights).sum(-1, keepdim=True)``."""
+    """A critic factored as Q = ψᵀw: ``q == (psi * reward_weights.unsqueeze(-3)).sum(-1, keepdim=True)``."""
 
     feature_dim: int
 
     def psi(self, obs: Tensor, act: Tensor, z: Tensor) -> Tensor:
-        """Successor features [heads, B, D]."""
+        """Successor features [K, heads, B, D]."""
 
     def reward_weights(self, z: Tensor) -> Tensor:
-        """Reward weights w(z) [B, D]."""
+        """Reward weights w(z) [K, B, D]."""
 
 
 @runtime_checkable
@@ -70,8 +70,10 @@ class MetaAgent(Protocol):
         ``generator``, so evaluation and collection use their own streams.
         """
 
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        """Actions [E, A] in [-1, 1] for observations [E, O]."""
+    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
+        """Actions [E, A] in [-1, 1] for observations [E, O]. ``active`` [E] marks the slots whose actions
+        are used: an agent of several seeds draws nothing for a seed with no active slot, so each seed's
+        acting stream advances exactly as in a lone run (one-seed agents may ignore it)."""
 
     def observe(
         self,
@@ -93,9 +95,9 @@ class MetaAgent(Protocol):
         """Posterior means [E, Z] of the online context (the prior mean where it is empty)."""
 
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
-        """One gradient step on a batch on ``device``; returns named statistics (losses, Q means, ...) as
-        0-dim tensors, or floats for config constants, without reading any tensor back to the host
-        (docs/device.md); the loop fetches them once per iteration."""
+        """One gradient step on a batch [K, ...] on ``device`` (K seeds, `metacard.core.seeds`); returns named
+        statistics (losses, Q means, ...) as [K] tensors, or floats for config constants, without reading
+        any tensor back to the host (docs/device.md); the loop fetches them once per iteration."""
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers and generator states: enough to resume bit-identically."""

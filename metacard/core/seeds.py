@@ -17,6 +17,7 @@ it, merged with `merge_seeds`: seed k starts from the weights it would have alon
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -25,9 +26,17 @@ Generators = Sequence[torch.Generator]
 """One generator per seed, in seed order."""
 
 
-def randn(shape: Sequence[int], generators: Generators, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """Standard normal draws [K, *shape], row k from seed k's generator (as a lone run would draw them)."""
-    draws = [torch.randn(tuple(shape), generator=g, dtype=dtype, device=device) for g in generators]
+def randn(
+    shape: Sequence[int], generators: Sequence[torch.Generator | None], dtype: torch.dtype, device: torch.device
+) -> Tensor:
+    """Standard normal draws [K, *shape], row k from seed k's generator (as a lone run would draw them);
+    a seed given ``None`` draws nothing and gets zeros (a seed that is not acting)."""
+    draws = [
+        torch.zeros(tuple(shape), dtype=dtype, device=device)
+        if g is None
+        else torch.randn(tuple(shape), generator=g, dtype=dtype, device=device)
+        for g in generators
+    ]
     return draws[0][None] if len(draws) == 1 else torch.stack(draws)
 
 
@@ -56,3 +65,43 @@ def merge_modules(modules: Sequence[nn.Module]) -> nn.Module:
 def num_seeds(module: nn.Module) -> int:
     """K: the size of the leading seed axis of the module's parameters."""
     return next(module.parameters()).shape[0]
+
+
+def split_state(state: Any, seed: int, num_seeds: int) -> Any:
+    """Seed ``seed``'s part of a K-seed agent's ``state_dict``: exactly the state that seed alone would have.
+
+    Tensors of one or more dims carry the seed axis first and are sliced; 0-dim tensors (Adam's shared
+    step count) and plain values are shared; ``generators`` lists hold one state per seed.
+    """
+    if isinstance(state, dict):
+        return {k: [v[seed]] if k == "generators" else split_state(v, seed, num_seeds) for k, v in state.items()}
+    if isinstance(state, list | tuple):
+        return type(state)(split_state(v, seed, num_seeds) for v in state)
+    if isinstance(state, Tensor) and state.dim() > 0:
+        if state.shape[0] != num_seeds:
+            raise ValueError(f"a state tensor of shape {tuple(state.shape)} has no seed axis of size {num_seeds}")
+        return state[seed : seed + 1].clone()
+    return state
+
+
+def merge_states(states: Sequence[Any]) -> Any:
+    """The inverse of `split_state`: one-seed states (seeds at the same step) -> the K-seed agent's state."""
+    first = states[0]
+    if isinstance(first, dict):
+        if any(s.keys() != first.keys() for s in states):
+            raise ValueError("the seeds' states hold different entries")
+        return {
+            k: [g for s in states for g in s[k]] if k == "generators" else merge_states([s[k] for s in states])
+            for k in first
+        }
+    if isinstance(first, list | tuple):
+        return type(first)(merge_states(parts) for parts in zip(*states, strict=True))
+    if isinstance(first, Tensor) and first.dim() > 0:
+        return torch.cat(list(states))
+    if any(not _same(s, first) for s in states[1:]):
+        raise ValueError(f"the seeds' states differ in a shared value ({first!r}): they are at different steps")
+    return first
+
+
+def _same(a: Any, b: Any) -> bool:
+    return bool(torch.equal(a, b)) if isinstance(a, Tensor) else a == b

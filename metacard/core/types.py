@@ -31,20 +31,29 @@ class TransitionBatch:
 
     @property
     def num_tasks(self) -> int:
-        return self.obs.shape[0]
+        return self.obs.shape[-3]
 
     @property
     def size(self) -> int:
-        return self.obs.shape[1]
+        return self.obs.shape[-2]
 
     def flat(self) -> TransitionBatch:
         """Merge the task and transition axes: [(K,) T, N, *] -> [(K,) T*N, *]."""
         return TransitionBatch(**{f.name: getattr(self, f.name).flatten(-3, -2) for f in fields(self)})
 
     @staticmethod
+    def cat(batches: list[TransitionBatch]) -> TransitionBatch:
+        """Batches of tasks [T_i, N, *] -> one batch [ΣT_i, N, *], in order."""
+        return TransitionBatch(
+            **{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in fields(TransitionBatch)}
+        )
+
+    @staticmethod
     def stack(batches: list[TransitionBatch]) -> TransitionBatch:
         """One batch per seed [T, N, *] -> [K, T, N, *]."""
-        return TransitionBatch(**{f.name: torch.stack([getattr(b, f.name) for b in batches]) for f in fields(TransitionBatch)})
+        return TransitionBatch(
+            **{f.name: torch.stack([getattr(b, f.name) for b in batches]) for f in fields(TransitionBatch)}
+        )
 
     @staticmethod
     def from_numpy(arrays: dict[str, np.ndarray]) -> TransitionBatch:

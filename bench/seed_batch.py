@@ -1,0 +1,136 @@
+"""What training K seeds in one batched agent costs against one seed (issue #11).
+
+    python bench/seed_batch.py                                    # pearl, metacard; K = 1 3 10; smoke small paper
+    python bench/seed_batch.py --budgets smoke --seeds 1 2 3 --steps 200
+    python bench/seed_batch.py --device cuda --budgets paper
+    python bench/seed_batch.py --quick                            # a few steps each: a check, not a figure
+
+Each method is built as a run builds it (``resolve(method, env, budget=...)``), for seeds 0..K-1 in
+one agent (`MethodSpec.build_seeds`), and ``agent.update`` is timed on random batches of the
+budget's shapes with a different batch per seed. The K values of one (method, budget) are timed in
+interleaved rounds, so a load change on a shared machine hits all alike. Columns: ``calls/s``
+(batched updates per second), ``seed-steps/s`` (K × calls/s: one seed's gradient steps per second),
+``cost vs K=1`` (time per call over the one-seed agent's; ≤ 2 for K = 3 is the issue's CPU target at
+smoke sizes) and ``seeds/s gain`` (K / cost). Rates are process-CPU time on the CPU, wall time on CUDA.
+Figures are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from grad_steps import DimsCache, Timer, random_transitions  # noqa: E402 - bench/ is not a package
+
+try:
+    from harness.config import resolve
+except ModuleNotFoundError:  # run from a checkout without an installed package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from harness.config import resolve
+from harness.registry import get_method
+from metacard.core.device import autocast, configure_matmul, resolve_device
+from metacard.core.seeding import torch_stream
+from metacard.core.types import TrainBatch, TransitionBatch
+
+
+def seed_batches(spec, num_seeds: int, obs_dim: int, act_dim: int, device: torch.device) -> list[TrainBatch]:
+    """Two [K, ...] batches (used in turn), each seed with its own random transitions."""
+    gen = torch_stream(0, "seed_batch", device)
+    t = spec.meta_batch
+
+    def one() -> TrainBatch:
+        ctx, rl, extra = (
+            random_transitions(t, n, obs_dim, act_dim, device, gen)
+            for n in (spec.context_size, spec.batch_size, spec.context_size)
+        )
+        return TrainBatch(
+            torch.arange(t, device=device),
+            TransitionBatch(**ctx),
+            TransitionBatch(**rl),
+            TransitionBatch(**extra) if spec.num_context_draws > 1 else None,
+        )
+
+    return [TrainBatch.stack([one() for _ in range(num_seeds)]) for _ in range(2)]
+
+
+def sweep(
+    method: str, env: str, budget: str, ks: list[int], dims: DimsCache, device: torch.device, precision: str, args
+) -> dict[int, Timer]:
+    overrides = {"algo.pretrain_steps": 0} if method == "ccm" else {}
+    cfg = resolve(method, env, budget=budget, overrides=overrides, precision=precision)
+    obs_dim, act_dim = dims(env, cfg.suite)
+    spec = get_method(method)
+    agents = {k: spec.build_seeds(cfg.algo, obs_dim, act_dim, range(k), device) for k in ks}
+    batches = {k: seed_batches(agents[k].data_spec, k, obs_dim, act_dim, device) for k in ks}
+    steps = args.steps or (4 if args.quick else 100 if budget == "smoke" else 20)
+    rounds, warmup = (1, 1) if args.quick else (4, 3)
+
+    def step_of(k: int):
+        def step(i: int) -> object:
+            with autocast(device, precision):
+                return agents[k].update(batches[k][i % 2])
+
+        return step
+
+    timers = {k: Timer() for k in ks}  # per call: K seeds' steps each
+    for k in ks:
+        for i in range(warmup):
+            step_of(k)(i)
+    per_round = max(1, steps // rounds)
+    for _ in range(rounds):
+        for k in ks:
+            timers[k].time(step_of(k), per_round, device)
+    return timers
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--methods", nargs="+", default=["pearl", "metacard"])
+    parser.add_argument("--env", default="door-close")
+    parser.add_argument(
+        "--budgets", nargs="+", default=["smoke", "small", "paper"], choices=["smoke", "small", "paper"]
+    )
+    parser.add_argument("--seeds", nargs="+", type=int, default=[1, 3, 10], help="values of K to compare")
+    parser.add_argument("--device", default="cpu", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU")
+    parser.add_argument("--steps", type=int, default=None, help="timed calls per K (default 100 smoke, 20 otherwise)")
+    parser.add_argument("--quick", action="store_true", help="a few steps each (a check that runs, not a figure)")
+    args = parser.parse_args(argv)
+    try:
+        device = resolve_device(args.device)
+    except ValueError as e:
+        parser.exit(2, f"seed_batch: {e}\n")
+    ks = sorted(set(args.seeds))
+    if ks[0] < 1:
+        parser.exit(2, "seed_batch: every K must be at least 1\n")
+    torch.set_num_threads(args.threads)
+    configure_matmul(device, args.precision)
+    gpu = f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""
+    basis = "process-CPU" if device.type == "cpu" else "wall"
+    print(
+        f"env={args.env} device={device}{gpu} precision={args.precision} torch={torch.__version__} "
+        f"threads={torch.get_num_threads()} rates: {basis} time"
+    )
+    print(
+        f"{'method':<9} {'budget':<6} {'K':>3} {'calls/s':>9} {'seed-steps/s':>12} "
+        f"{'cost vs K=1':>11} {'seeds/s gain':>12}"
+    )
+    dims = DimsCache(None, None)
+    for budget in args.budgets:
+        for method in args.methods:
+            timers = sweep(method, args.env, budget, ks, dims, device, args.precision, args)
+            rate = {k: (t.cpu_rate if device.type == "cpu" else t.wall_rate) for k, t in timers.items()}
+            base = rate.get(1)  # calls/s of the one-seed agent
+            for k in ks:
+                cost = f"{base / rate[k]:11.2f}" if base else f"{'-':>11}"
+                gain = f"{k * rate[k] / base:12.2f}" if base else f"{'-':>12}"
+                print(f"{method:<9} {budget:<6} {k:>3} {rate[k]:9.1f} {k * rate[k]:12.1f} {cost} {gain}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

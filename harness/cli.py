@@ -120,6 +120,7 @@ def _help_texts() -> dict[str, str]:
 RUN_EXAMPLES = """examples:
   harness run --method metacard --env door-close --seed 0 --budget smoke
   harness run --method pearl --env point-robot --set schedule.num_iterations=10 --set algo.encoder.kl_weight=0.5
+  harness run --method metacard --env button-press --seeds 0 1 2 --budget small --device auto  # one batched agent
   harness run --method metacard --env door-close --variant no-lcard --tracking-uri http://localhost:5000
   harness run --method rl2 --env half-cheetah-dir --budget paper --print-config > config.json
   harness run --method varibad --env half-cheetah-dir --budget paper --dry-run   # totals, no training"""
@@ -164,7 +165,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="SEED",
         help="train these seeds together in one process as one batched agent, each its own MLflow run,"
-        " config hash and checkpoint (SAC-family methods; docs/seeds.md)",
+        " config hash and checkpoint (SAC-family methods, docs/seeds.md) (default: none, --seed alone)",
     )
     r.add_argument("--budget", default="smoke", help=texts["budget"])
     r.add_argument("--variant", default="default", help=f"a variant of the method ({texts['variant']})")

@@ -82,7 +82,8 @@ def test_an_update_reads_nothing_back_to_the_host(method: str) -> None:
         trainer.close()
     assert calls == []
     assert stats and all(isinstance(v, (torch.Tensor, float)) for v in stats.values())
-    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
+    per_seed = (1,) if get_method(method).family == "off-policy" else ()  # [K] per seed; learn: one seed, 0-dim
+    assert all(v.shape == per_seed for v in stats.values() if isinstance(v, torch.Tensor))
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -158,10 +158,9 @@ class CCMAgent(PEARLAgent):
 
     def build_optimizers(self) -> None:
         super().build_optimizers()
-        if hasattr(self, "explorer"):  # PEARL's __init__ builds its optimisers before W and the explorer exist
-            self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=self.cfg.net.lr)
-            self.explorer.build_optimizers()
-            del self.explorer.optimizers["encoder"]  # ours, trained by our losses only
+        self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=self.cfg.net.lr)
+        self.explorer.build_optimizers()
+        del self.explorer.optimizers["encoder"]  # ours, trained by our losses only
 
     def merge_seeds(self: C, others: list[C]) -> C:
         merged = super().merge_seeds(others)

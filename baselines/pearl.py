@@ -62,7 +62,7 @@ class PEARLAgent(SetEncoderAgent):
         sac = cfg.sac
         target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
         self.temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
-        self.build_optimizers()
+        PEARLAgent.build_optimizers(self)  # PEARL's own: subclasses build theirs once their networks exist
 
     def networks(self) -> dict[str, nn.Module]:
         names = ("encoder", "policy", "qf", "vf", "target_vf", "temperature")

@@ -100,9 +100,8 @@ class SFCAgent(PEARLAgent):
 
     def build_optimizers(self) -> None:
         super().build_optimizers()
-        if hasattr(self, "target_psi"):  # PEARL's __init__ builds its optimisers before the SF networks exist
-            lr = self.cfg.net.lr
-            self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=lr) for n in SF_NETS})
+        lr = self.cfg.net.lr
+        self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=lr) for n in SF_NETS})
 
     def feature_losses(self, batch: TrainBatch, z: Tensor, q_loss: Tensor, kl: Tensor) -> SFCFeatureLosses:
         """L_r, L_ψ and the encoder loss [K], on the z per RL transition [K, T*B, Z] that PEARL's critic used."""

@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 import torch
 
-FORMAT = 2
-"""1: pickled numpy arrays, no config hash (before #16); 2: weights-only, meta with config hash."""
+FORMAT = 3
+"""1: pickled numpy arrays, no config hash (before #16); 2: weights-only, meta with config hash; 3: the agent's
+networks, optimiser moments and training generators carry the seed axis (issue #11), one seed per file."""
 FILE_NAME = "checkpoint.pt"
 _ARRAY, _SCALAR = "__ndarray__", "__npscalar__"
 _FIX = "delete it or rerun with --fresh"

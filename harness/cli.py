@@ -131,6 +131,7 @@ TUNE_EXAMPLES = """examples:
 STUDY_EXAMPLES = """examples:
   harness study paper_table --budget small --seeds 0 1 --methods pearl metacard --envs door-close button-press
   harness study paper_table --suite mujoco --workers 2
+  harness study paper_table --seeds 0 1 2 --device cpu --batch-seeds   # one job per cell's seeds
   harness study ablation --variants default no-lcard full
   harness study tsne --tsne-trials 20 --scheduler tcp://host:8786"""
 
@@ -505,6 +506,13 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
     s.add_argument("--fresh", action="store_true", help="retrain every cell even if an identical run finished")
     s.add_argument("--tsne-trials", type=int, default=20, help="tsne: protocol trials (points) per test task")
     _add_device(s, "every cell")
+    s.add_argument(
+        "--batch-seeds",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train the seeds of each SAC-family cell together in one worker as one batched agent, each its"
+        " own MLflow run and checkpoint (as harness run --seeds) (default: on when --device is a CUDA device)",
+    )
     _add_progress(s, "a line per finished cell and per t-SNE run")
 
 
@@ -531,6 +539,7 @@ def _study(args: argparse.Namespace) -> int:
         progress=_progress(args),
         device=args.device,
         precision=args.precision,
+        batch_seeds=args.batch_seeds,
     )
     try:
         result = run_study(args.study, opts)

@@ -3,7 +3,8 @@
 Both executors run top-level functions on picklable items and return one `Outcome` per item:
 an exception in a job, or the death of the process running it, fails that job only.
 `run_grid` runs a grid's cells this way, all logging to one MLflow store: FINISHED cells are
-reused without being dispatched, interrupted ones resume from their checkpoints (`harness.run`).
+reused without being dispatched, interrupted ones resume from their checkpoints (`harness.run`);
+with ``batch_seeds`` the seeds of one cell are one job, trained together as one batched agent.
 """
 
 from __future__ import annotations
@@ -318,17 +319,44 @@ def finished_runs(tracking_uri: str, experiment: str) -> dict[str, str]:
 
 
 BUSY = "busy"
-"""A cell another process was running when this worker reached it (its run lock was taken)."""
+"""A job whose cells another process was running when this worker reached them (a run lock was taken)."""
 
 
-def _run_cell(job: tuple[Any, RunOptions]) -> RunOutcome:
-    from harness.run import RunBusyError, RunOutcome, run
+def _run_cells(job: tuple[list[Any], RunOptions]) -> list[RunOutcome] | str:
+    """One job: its configs (one cell, or seeds of one cell trained together) through `harness.run.run_seeds`;
+    `BUSY` if a lock was taken."""
+    from harness.run import RunBusyError, run_seeds
 
-    config, opts = job
+    configs, opts = job
     try:
-        return run(config, opts)
+        return run_seeds(configs, opts)
     except RunBusyError:  # claimed by another worker or study: come back to it at the end
-        return RunOutcome("", BUSY, {})
+        return BUSY
+
+
+def seed_groups(cells: Sequence[Cell], indices: Sequence[int], batch_seeds: bool) -> list[list[int]]:
+    """``indices`` as the jobs that run them: with ``batch_seeds``, the cells of a SAC-family method whose
+    configs differ only in the seed form one group (issue #11; on-policy methods train one seed per
+    process); every other cell is a group of its own. Groups in the order of their first cell, each in seed
+    order: `harness.run.run_seeds` takes the locks in that order, so two grids waiting for each other's
+    seeds (``wait_for_lock``) never hold one lock each."""
+    from harness.registry import get_method
+    from metacard.core.config import to_json
+
+    groups: dict[Any, list[int]] = {}
+    for i in indices:
+        cfg = cells[i].config
+        batchable = batch_seeds and get_method(cfg.method).family == "off-policy"
+        groups.setdefault(to_json(replace(cfg, seed=0)) if batchable else i, []).append(i)
+    return [sorted(group, key=lambda i: cells[i].seed) for group in groups.values()]
+
+
+def group_name(cells: Sequence[Cell]) -> str:
+    """A job's name: its cell's, or ``"pearl point-robot s0,1,2"`` for seeds trained together."""
+    if len(cells) == 1:
+        return cells[0].name
+    head = cells[0].name.rpartition(" s")[0]  # `Cell.name` ends with the seed
+    return f"{head} s{','.join(str(c.seed) for c in cells)}"
 
 
 def run_grid(
@@ -336,14 +364,18 @@ def run_grid(
     opts: RunOptions,
     executor: Executor,
     on_result: Callable[[CellResult], None] | None = None,
+    batch_seeds: bool = False,
 ) -> list[CellResult]:
     """Run (or reuse, or resume) every cell; results in the order of ``cells``.
 
     ``opts`` applies to every cell; its tracking URI and checkpoint folder are made absolute first.
-    A cell is claimed by the run lock of whichever worker starts it (`harness.run.run`, which also
+    With ``batch_seeds`` the cells to run that differ only in the seed (SAC-family methods) are one
+    job, trained together as one batched agent (`harness.run.run_seeds`; each seed still its own MLflow
+    run, checkpoint and lock); a failing job fails each of its cells with its error, and its cells'
+    ``wall_s`` is the job's. A cell is claimed by the run lock of whichever worker starts it (which also
     re-checks for a FINISHED run under that lock), so concurrent studies on one store split the
-    cells instead of training them twice. Cells found running elsewhere are visited again after
-    the others, waiting for their lock: then they are reused (or resumed, if their process died).
+    cells instead of training them twice. Jobs that found a cell running elsewhere are run again after
+    the others, waiting for the locks: then their cells are reused (or resumed, if that process died).
     Raises only for problems of the whole grid (store unreachable, bad URI, no scheduler).
     """
     opts = replace(
@@ -353,38 +385,41 @@ def run_grid(
     )
     done = {} if opts.fresh else finished_runs(opts.tracking_uri, opts.experiment)
     results: list[CellResult | None] = [None] * len(cells)
+
+    def publish(i: int, res: CellResult) -> None:
+        results[i] = res
+        if on_result is not None:
+            on_result(res)
+
     todo = []
     for i, cell in enumerate(cells):
         run_id = done.get(cell.config.config_hash)
         if run_id is None:
             todo.append(i)
-            continue
-        results[i] = CellResult(cell, "reused", run_id)
-        if on_result is not None:
-            on_result(results[i])
+        else:
+            publish(i, CellResult(cell, "reused", run_id))
 
-    def dispatch(indices: list[int], run_opts: RunOptions) -> list[int]:
-        """Run ``indices``; the ones found busy."""
-        busy: list[int] = []
+    def dispatch(groups: list[list[int]], run_opts: RunOptions) -> list[list[int]]:
+        """Run ``groups``, one job each; the groups found busy."""
+        busy: list[list[int]] = []
 
         def record(k: int, outcome: Outcome) -> None:
-            cell = cells[indices[k]]
-            if outcome.ok and outcome.value.status == BUSY:
-                busy.append(indices[k])
+            if outcome.ok and outcome.value == BUSY:
+                busy.append(groups[k])
                 return
-            if outcome.ok:
-                res = CellResult(cell, outcome.value.status, outcome.value.run_id, wall_s=outcome.wall_s)
-            else:
-                res = CellResult(cell, "failed", None, outcome.error, outcome.traceback, outcome.wall_s)
-            results[indices[k]] = res
-            if on_result is not None:
-                on_result(res)
+            for j, i in enumerate(groups[k]):
+                if outcome.ok:
+                    out = outcome.value[j]
+                    publish(i, CellResult(cells[i], out.status, out.run_id, wall_s=outcome.wall_s))
+                else:
+                    publish(i, CellResult(cells[i], "failed", None, outcome.error, outcome.traceback, outcome.wall_s))
 
-        jobs = [(cells[i].config, run_opts) for i in indices]
-        executor.map(_run_cell, jobs, [cells[i].name for i in indices], record)
+        jobs = [([cells[i].config for i in group], run_opts) for group in groups]
+        names = [group_name([cells[i] for i in group]) for group in groups]
+        executor.map(_run_cells, jobs, names, record)
         return busy
 
-    busy = dispatch(todo, opts)
+    busy = dispatch(seed_groups(cells, todo, batch_seeds), opts)
     if busy:
         dispatch(sorted(busy), replace(opts, wait_for_lock=True, fresh=False))
     return [r for r in results if r is not None]

@@ -91,6 +91,17 @@ class StudyOptions:
     bootstrap_reps: int = 2000
     progress: bool = True
     """One line per finished cell on stderr."""
+    batch_seeds: bool | None = None
+    """Train the seeds of each SAC-family cell together in one job, as one batched agent (issue #11;
+    `harness.executors.run_grid`); None: on when the study's device is a CUDA device."""
+
+    def seeds_batched(self) -> bool:
+        """``batch_seeds`` with its default resolved (``device="auto"`` by `resolve_device`)."""
+        if self.batch_seeds is not None:
+            return self.batch_seeds
+        from metacard.core.device import resolve_device
+
+        return resolve_device(self.device).type == "cuda"
 
 
 @dataclass(frozen=True)
@@ -181,6 +192,7 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
 
     start = time.perf_counter()
     resolve_device(opts.device)  # an unavailable device is one error for the study, not one per cell
+    batched = opts.seeds_batched()
     plan = make_plan(study, opts)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per download otherwise
     uri = absolute_tracking_uri(opts.tracking_uri or default_tracking_uri())
@@ -189,7 +201,8 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
     run_opts = RunOptions(
         uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False, device=opts.device
     )
-    results = run_grid(cells, run_opts, executor, print_progress(len(cells)) if opts.progress else None)
+    progress = print_progress(len(cells)) if opts.progress else None
+    results = run_grid(cells, run_opts, executor, progress, batch_seeds=batched)
 
     files, errors = _render_tables(uri, plan, opts)
     embed_failures: list[Outcome] = []
@@ -209,9 +222,8 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
         files[failures.name] = failures
     wall = time.perf_counter() - start
     report_id = log_report(uri, plan, opts, results, files, wall)
-    return StudyResult(
-        plan, uri, executor.description, results, wall, files, report_id, errors, embed_failures, separation
-    )
+    how = executor.description + (", seeds of a cell batched" if batched else "")
+    return StudyResult(plan, uri, how, results, wall, files, report_id, errors, embed_failures, separation)
 
 
 def _expand(plan: Plan, opts: StudyOptions) -> list[Cell]:

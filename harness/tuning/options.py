@@ -34,6 +34,11 @@ class StudyOptions:
     progress: bool = False
     device: str = "cpu"
     """Where every trial's runs train (docs/device.md); not part of their config hashes."""
+    trial_seeds: bool = False
+    """Train the seeds of one trial and task together in one process as one batched agent (issue #11;
+    SAC-family methods; `harness.run.run_seeds`) instead of one after another. The objective is the same
+    (up to float rounding), so it is not part of the study's signature; the intermediate values come in
+    another order (docs/tuning.md)."""
 
     def __post_init__(self) -> None:
         if self.trials < 0:

@@ -126,6 +126,7 @@ RUN_EXAMPLES = """examples:
   harness run --method varibad --env half-cheetah-dir --budget paper --dry-run   # totals, no training"""
 TUNE_EXAMPLES = """examples:
   harness tune --env point-robot --seeds 0 1 --trials 30 --set schedule.num_iterations=20
+  harness tune --env door-close --seeds 0 1 2 --trials 30 --budget small --device auto --trial-seeds
   harness tune --env door-close button-press --trials 20 --budget small --workers 2
   harness tune --env point-robot --trials 10 --space alpha=1e-2:1:log beta=off --export-best point-robot"""
 STUDY_EXAMPLES = """examples:
@@ -282,6 +283,13 @@ def _add_tune_parser(sub: Any, texts: dict[str, str]) -> None:
     )
     t.add_argument("--presets-dir", type=Path, default=None, help="where --export-best writes (default: ./presets)")
     _add_device(t, "every trial's runs")
+    t.add_argument(
+        "--trial-seeds",
+        action="store_true",
+        help="train the --seeds of one trial and task together in one process as one batched agent instead of"
+        " one after another; same objective, not part of the study's identity (SAC-family methods,"
+        " docs/tuning.md) (default: off)",
+    )
     _add_progress(t, "a progress bar per run")
 
 
@@ -444,6 +452,7 @@ def _tune(args: argparse.Namespace) -> int:
         presets_dir=args.presets_dir,
         progress=_progress(args),
         device=args.device,
+        trial_seeds=args.trial_seeds,
     )
     res = tune(spec, opts)
     states = ", ".join(f"{n.lower()} {c}" for n, c in res.states.items()) or "no trials"

@@ -1,7 +1,8 @@
 """Hyperparameter search for MetaCARD's λ, α and β with Optuna, tracked in MLflow (docs/tuning.md).
 
 One *trial* trains and meta-tests the method once per (env, seed) of the study, in that fixed
-order (env-major), with the trial's parameters. Its value, which the study maximises, is
+order (env-major), with the trial's parameters (with ``--trial-seeds`` the seeds of an env train
+together, as one batched agent). Its value, which the study maximises, is
 
     objective = mean over the (env, seed) runs of the run's final meta-test evaluation,
 
@@ -32,6 +33,7 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from harness.registry import get_method
 from harness.tracking import TrackingError, default_tracking_uri
 from harness.tuning.objective import Objective
 from harness.tuning.options import PRUNERS, StudyOptions, TuneResult
@@ -146,6 +148,8 @@ def _worker_entry(share: _Share) -> None:
 def tune(spec: TuneSpec, opts: StudyOptions) -> TuneResult:
     """Run ``opts.trials`` more trials of the study over ``opts.workers`` processes, then summarise."""
     resolve_device(opts.device)  # an unavailable device is refused before any study or run exists
+    if opts.trial_seeds and get_method(spec.method).family != "off-policy":
+        raise ValueError(f"--trial-seeds trains SAC-family methods only; {spec.method} trains one seed per process")
     evals = validate(spec)
     spec, notes = drop_inert(spec)  # before the study exists: its stored signature lists what is searched
     for note in notes:

@@ -12,6 +12,7 @@ import io
 import pickle
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,9 +22,10 @@ from filelock import FileLock
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.executors import CellResult, DaskExecutor, run_grid
+from harness.executors import CellResult, DaskExecutor, Outcome, group_name, guarded, run_grid, seed_groups
 from harness.grid import expand
-from harness.run import RunOptions, run
+from harness.locks import FileLock as FileLockOfRun
+from harness.run import LOCK_NAME, RunOptions, run, run_folder
 from harness.study import StudyOptions, StudyResult, paper_table, tsne
 from reports.collect import load_runs
 
@@ -220,3 +222,151 @@ def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenar
     (scores,) = result.separation.values()
     assert set(scores) == {"silhouette", "probe_accuracy"}
     assert "| PEARL (seed 1) | 12 | 4 |" in result.files["tsne_point-robot.md"].read_text()
+
+
+# ---- seeds as a batch dimension (issue #11): run_grid(batch_seeds=True), --batch-seeds --------------
+
+ONE_ITERATION = {"schedule.num_iterations": 1, "schedule.num_train_steps_per_itr": 5}
+
+
+class InProcess:
+    """An executor that runs every job in this process and records each call: its job names and whether
+    its jobs wait for busy locks."""
+
+    description = "this process"
+
+    def __init__(self, after_call: Callable[[], None] | None = None) -> None:
+        self.calls: list[tuple[list[str], bool]] = []
+        self.after_call = after_call
+
+    def map(self, fn, items, names, on_done=None) -> list[Outcome]:  # noqa: ANN001 - the Executor protocol
+        self.calls.append((list(names), any(opts.wait_for_lock for _, opts in items)))
+        outcomes = []
+        for k, (item, name) in enumerate(zip(items, names, strict=True)):
+            outcomes.append(guarded(fn, item, name))
+            if on_done is not None:
+                on_done(k, outcomes[-1])
+        if self.after_call is not None:
+            self.after_call()
+        return outcomes
+
+
+def _final_metrics(client: MlflowClient, run_id: str) -> dict[str, float]:
+    metrics = client.get_run(run_id).data.metrics
+    return {k: v for k, v in metrics.items() if not k.startswith(("time/", "system/"))}
+
+
+def _experiment_runs(client: MlflowClient, experiment: str) -> list:
+    return client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
+
+
+def test_batched_seeds_log_the_numbers_of_the_unbatched_grid_and_a_rerun_reuses_them(
+    mlflow_uri: str, tmp_path: Path
+) -> None:
+    cells = expand(["pearl"], ENVS, [0, 1], overrides=ONE_ITERATION)
+    client = MlflowClient(mlflow_uri)
+    results = {}
+    for batch in (True, False):
+        executor = InProcess()
+        opts = RunOptions(mlflow_uri, f"batch-{batch}", tmp_path / "ck", progress=False)
+        results[batch] = run_grid(cells, opts, executor, batch_seeds=batch)
+        assert [r.status for r in results[batch]] == ["finished", "finished"], [r.error for r in results[batch]]
+        jobs = [["pearl point-robot s0,1"]] if batch else [["pearl point-robot s0", "pearl point-robot s1"]]
+        assert [names for names, _ in executor.calls] == jobs
+        runs = _experiment_runs(client, f"batch-{batch}")
+        assert sorted((r.data.tags["seed"], r.info.status) for r in runs) == [("0", "FINISHED"), ("1", "FINISHED")]
+        assert {r.info.run_id for r in runs} == {r.run_id for r in results[batch]}
+    for together, alone in zip(results[True], results[False], strict=True):
+        assert together.cell == alone.cell
+        got, want = _final_metrics(client, together.run_id), _final_metrics(client, alone.run_id)
+        assert got.keys() == want.keys() and "eval/test/return" in got
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-5)
+
+    rerun = InProcess()
+    opts = RunOptions(mlflow_uri, "batch-True", tmp_path / "ck", progress=False)
+    again = run_grid(cells, opts, rerun, batch_seeds=True)
+    assert [(r.status, r.run_id) for r in again] == [("reused", r.run_id) for r in results[True]]
+    assert rerun.calls == [([], False)]  # nothing dispatched ...
+    assert len(_experiment_runs(client, "batch-True")) == 2  # ... and no run added
+
+
+def test_a_batched_group_trains_only_the_seeds_not_finished(mlflow_uri: str, tmp_path: Path) -> None:
+    cells = expand(["pearl"], ENVS, [0, 1, 2], overrides=ONE_ITERATION)
+    opts = RunOptions(mlflow_uri, "partial", tmp_path / "ck", progress=False)
+    first = run(cells[1].config, opts)
+    executor = InProcess()
+    results = run_grid(cells, opts, executor, batch_seeds=True)
+    assert [r.status for r in results] == ["finished", "reused", "finished"]
+    assert results[1].run_id == first.run_id
+    assert executor.calls == [(["pearl point-robot s0,2"], False)]
+    assert len(_experiment_runs(MlflowClient(mlflow_uri), "partial")) == 3
+
+
+def test_seed_groups_batch_sac_family_seeds_of_one_config_only() -> None:
+    cells = [
+        *expand(["metacard"], ENVS, [1, 0], variants=["default", "no-lcard"]),
+        *expand(["rl2"], ENVS, [0, 1]),
+        *expand(["pearl"], ["point-robot-wind"], [0]),
+    ]
+    names = [[cells[i].name for i in group] for group in seed_groups(cells, range(len(cells)), True)]
+    assert names == [
+        ["metacard point-robot s0", "metacard point-robot s1"],  # seed order: the order its locks are taken in
+        ["metacard[no-lcard] point-robot s0", "metacard[no-lcard] point-robot s1"],
+        ["rl2 point-robot s0"],  # on-policy: one seed per process
+        ["rl2 point-robot s1"],
+        ["pearl point-robot-wind s0"],
+    ]
+    assert seed_groups(cells, [0, 2], False) == [[0], [2]]
+    assert group_name([cells[1], cells[3]]) == "metacard[no-lcard] point-robot s1,0"
+
+
+def test_a_failing_group_fails_each_of_its_cells(mlflow_uri: str, tmp_path: Path) -> None:
+    cells = expand(["pearl"], ENVS, [0, 1], overrides=ONE_ITERATION)
+    opts = RunOptions(mlflow_uri, "corrupt", tmp_path / "ck", progress=False)
+    bad = run_folder(cells[1].config, opts) / "checkpoint.pt"
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"not a checkpoint")
+    results = run_grid(cells, opts, InProcess(), batch_seeds=True)
+    assert [r.status for r in results] == ["failed", "failed"]
+    assert all(r.error.startswith("CheckpointError: corrupt checkpoint") and r.traceback for r in results)
+    assert [r.cell for r in results] == cells
+
+
+def test_a_busy_group_is_run_again_at_the_end_waiting_for_its_locks(mlflow_uri: str, tmp_path: Path) -> None:
+    cells = expand(["pearl"], ENVS, [0, 1], overrides=ONE_ITERATION)
+    opts = RunOptions(mlflow_uri, "busy", (tmp_path / "ck").resolve(), progress=False)
+    held = FileLockOfRun(run_folder(cells[1].config, opts) / LOCK_NAME).acquire()  # seed 1 "runs elsewhere"
+    executor = InProcess(after_call=held.release)  # ... and ends after the first round
+    results = run_grid(cells, opts, executor, batch_seeds=True)
+    assert [r.status for r in results] == ["finished", "finished"], [r.error for r in results]
+    assert executor.calls == [(["pearl point-robot s0,1"], False), (["pearl point-robot s0,1"], True)]
+
+
+def test_batch_seeds_defaults_to_on_for_a_cuda_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    import metacard.core.device
+
+    assert StudyOptions(device="cpu").seeds_batched() is False
+    assert StudyOptions(device="cpu", batch_seeds=True).seeds_batched() is True
+    monkeypatch.setattr(metacard.core.device, "resolve_device", lambda name: torch.device("cuda", 0))
+    assert StudyOptions(device="auto").seeds_batched() is True
+    assert StudyOptions(device="auto", batch_seeds=False).seeds_batched() is False
+
+
+def test_cli_batch_seeds_reaches_the_study(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], mlflow_uri: str
+) -> None:
+    import harness.study
+
+    seen = []
+
+    def spy(study: str, opts: StudyOptions) -> None:
+        seen.append(opts.batch_seeds)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(harness.study, "run_study", spy)
+    for flag in ([], ["--batch-seeds"], ["--no-batch-seeds"]):
+        assert main(["study", "paper_table", "--tracking-uri", mlflow_uri, *flag]) == 2
+    assert seen == [None, True, False]
+    assert "stop here" in capsys.readouterr().err

@@ -23,6 +23,7 @@ from harness.tuning import storage as tune_storage
 STUDY = "metacard-point-robot-wind-smoke"  # a dynamics family: λ acts (φ(s', z) with f and h)
 TINY = ["--set", "schedule.num_iterations=1", "--set", "schedule.num_train_steps_per_itr=2"]
 TWO_EVALS = ["--set", "schedule.num_iterations=2"]
+ENV, METRIC = "point-robot-wind", "eval/test/return"
 LOG_PLOTS = reporting.log_plots
 SPACE = {
     "lambda": FloatDistribution(0.0, 1.0),
@@ -278,3 +279,40 @@ def test_the_default_lambda_is_dropped_with_a_note_where_it_is_inert(
     assert "note: not searching lambda (algo.lam): it has no effect" in capsys.readouterr().err
     (trial,) = optuna.load_study(study_name="metacard-point-robot-smoke", storage=tuner.storage()).trials
     assert set(trial.params) == {"alpha", "beta"}
+
+
+def test_trial_seeds_train_a_trials_seeds_together_for_the_same_value(
+    tuner: Tuner, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import harness.run
+
+    batches, run_seeds = [], harness.run.run_seeds
+
+    def spy(cfgs, opts):  # noqa: ANN001, ANN202 - harness.run.run_seeds
+        batches.append([c.seed for c in cfgs])
+        return run_seeds(cfgs, opts)
+
+    monkeypatch.setattr(harness.run, "run_seeds", spy)
+    for db, flag in (("apart.db", []), ("together.db", ["--trial-seeds"])):
+        tuner("--trials", "1", "--seeds", "0", "1", *TWO_EVALS, *flag, db=db)
+    assert batches == [[0], [1], [0, 1]]
+    (apart,), (together,) = tuner.study("apart.db").trials, tuner.study("together.db").trials
+    assert together.state == TrialState.COMPLETE and together.params == apart.params  # same sampler seed
+    assert together.value == pytest.approx(apart.value, rel=1e-6)
+    assert together.user_attrs["finals"] == pytest.approx(apart.user_attrs["finals"], rel=1e-6)
+    assert (apart.user_attrs["trial_seeds"], together.user_attrs["trial_seeds"]) == (False, True)
+    # intermediate values: every started run's latest evaluation, the two seeds in turn at each iteration
+    evals = [
+        [m.value for m in tuner.client.get_metric_history(together.user_attrs["runs"][f"{ENV}/s{seed}"], METRIC)]
+        for seed in (0, 1)
+    ]
+    (a0, a1), (b0, b1) = evals
+    expected = [a0, (a0 + b0) / 2, (a1 + b0) / 2, (a1 + b1) / 2]
+    assert list(together.intermediate_values.values()) == pytest.approx(expected, rel=1e-9)
+    assert expected[-1] == pytest.approx(together.value, rel=1e-9)
+
+    capsys.readouterr()
+    tuner("--trials", "1", "--method", "rl2", "--seeds", "0", "1", "--trial-seeds", code=2)
+    refused = "harness: error: --trial-seeds trains SAC-family methods only; rl2 trains one seed per process"
+    assert _err(capsys) == refused
+    assert not (tuner.tmp / "optuna.db").exists()  # refused before anything was created

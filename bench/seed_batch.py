@@ -4,6 +4,7 @@
     python bench/seed_batch.py --budgets smoke --seeds 1 2 3 --steps 200
     python bench/seed_batch.py --device cuda --budgets paper
     python bench/seed_batch.py --quick                            # a few steps each: a check, not a figure
+    python bench/seed_batch.py --budgets --whole-run-iterations 3  # only the whole-run figures
 
 Each method is built as a run builds it (``resolve(method, env, budget=...)``), for seeds 0..K-1 in
 one agent (`MethodSpec.build_seeds`), and ``agent.update`` is timed on random batches of the
@@ -12,13 +13,19 @@ interleaved rounds, so a load change on a shared machine hits all alike. Columns
 (batched updates per second), ``seed-steps/s`` (K × calls/s: one seed's gradient steps per second),
 ``cost vs K=1`` (time per call over the one-seed agent's; ≤ 2 for K = 3 is the issue's CPU target at
 smoke sizes) and ``seeds/s gain`` (K / cost). Rates are process-CPU time on the CPU, wall time on CUDA.
-Figures are printed, never asserted.
+
+Whole runs (``--whole-run-iterations``, at the smoke budget): the K-seed trainer of `harness.run`
+(collection of all seeds' slots in one rollout, batched updates, meta-tests) runs that many iterations
+after its first (which adds the initial collection), and ``env-steps/s/seed`` is one seed's training env
+steps per wall second, so K seeds cost nothing extra where it stays flat. Figures are printed, never
+asserted.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -32,6 +39,8 @@ except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from harness.config import resolve
 from harness.registry import get_method
+from harness.suites import make_suite
+from harness.trainer import make_trainer
 from metacard.core.device import autocast, configure_matmul, resolve_device
 from metacard.core.seeding import torch_stream
 from metacard.core.types import TrainBatch, TransitionBatch
@@ -87,12 +96,34 @@ def sweep(
     return timers
 
 
+def whole_run(method: str, env: str, k: int, iterations: int, device: torch.device) -> tuple[float, float, float]:
+    """(env-steps/s per seed, wall s per iteration, process-CPU s per iteration) of ``iterations`` smoke iterations."""
+    sets = {"schedule.num_iterations": iterations + 1}
+    cfgs = [resolve(method, env, seed, "smoke", overrides=sets) for seed in range(k)]
+    suites = [make_suite(env, c.seed, c.suite) for c in cfgs]
+    probe = suites[0].make_env()
+    agent = get_method(method).build_seeds(cfgs[0].algo, probe.obs_dim, probe.act_dim, range(k), device)
+    probe.close()
+    trainer = make_trainer(cfgs, suites, agent)
+    try:
+        logs = trainer.run_iteration(time.perf_counter)  # iteration 1 also collects every task's initial data
+        before = sum(log.env_steps for log in logs)
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(iterations):
+            logs = trainer.run_iteration(time.perf_counter)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    finally:
+        trainer.close()
+    steps = sum(log.env_steps for log in logs) - before
+    return steps / k / wall, wall / iterations, cpu / iterations
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=["pearl", "metacard"])
     parser.add_argument("--env", default="door-close")
     parser.add_argument(
-        "--budgets", nargs="+", default=["smoke", "small", "paper"], choices=["smoke", "small", "paper"]
+        "--budgets", nargs="*", default=["smoke", "small", "paper"], choices=["smoke", "small", "paper"]
     )
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 3, 10], help="values of K to compare")
     parser.add_argument("--device", default="cpu", help="auto, cpu, cuda or cuda:N")
@@ -100,6 +131,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU")
     parser.add_argument("--steps", type=int, default=None, help="timed calls per K (default 100 smoke, 20 otherwise)")
     parser.add_argument("--quick", action="store_true", help="a few steps each (a check that runs, not a figure)")
+    parser.add_argument(
+        "--whole-run-iterations", type=int, default=2, help="smoke iterations timed per K in whole runs (0: none)"
+    )
     args = parser.parse_args(argv)
     try:
         device = resolve_device(args.device)
@@ -130,6 +164,15 @@ def main(argv: list[str] | None = None) -> None:
                 cost = f"{base / rate[k]:11.2f}" if base else f"{'-':>11}"
                 gain = f"{k * rate[k] / base:12.2f}" if base else f"{'-':>12}"
                 print(f"{method:<9} {budget:<6} {k:>3} {rate[k]:9.1f} {k * rate[k]:12.1f} {cost} {gain}", flush=True)
+    if args.whole_run_iterations > 0:
+        print(
+            f"\nwhole runs at smoke on {args.env}, {args.whole_run_iterations} iteration(s) after the first (wall time)"
+        )
+        print(f"{'method':<9} {'K':>3} {'env-steps/s/seed':>16} {'wall s/it':>9} {'cpu s/it':>8}")
+        for method in args.methods:
+            for k in ks:
+                per_seed, wall, cpu = whole_run(method, args.env, k, args.whole_run_iterations, device)
+                print(f"{method:<9} {k:>3} {per_seed:16.1f} {wall:9.2f} {cpu:8.2f}", flush=True)
 
 
 if __name__ == "__main__":

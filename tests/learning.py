@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from typing import Any
 
+import torch
+
 from harness.config import resolve
-from harness.protocol import evaluate
+from harness.protocol import evaluate_seeds
 from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
-from metacard.core.seeding import numpy_stream, seed_torch_init, torch_stream
+from metacard.core.seeding import numpy_stream, torch_stream
 
 TOY_LEARNING = {
     "algo.net.hidden": "64,64",
@@ -45,27 +48,39 @@ def adapted_vs_prior(
     seed: int = 0,
     variant: str = "default",
 ) -> LearningResult:
+    return adapted_vs_prior_seeds(method, env, overrides, [seed], variant)[0]
+
+
+def adapted_vs_prior_seeds(
+    method: str,
+    env: str = "point-robot",
+    overrides: dict[str, Any] | None = None,
+    seeds: Sequence[int] = (0,),
+    variant: str = "default",
+) -> list[LearningResult]:
+    """Train ``seeds`` together (one batched agent, issue #11), then meta-test each seed on its test tasks
+    with and without inference; one result per seed (``seconds``: the whole batch's)."""
     t0 = time.perf_counter()
-    cfg = resolve(method, env, seed, "small", variant, {**TOY_LEARNING, **(overrides or {})})
-    suite = make_suite(env, seed, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(seed)
-    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
-    trainer = make_trainer([cfg], [suite], agent)
-    while trainer.iteration < cfg.schedule.num_iterations:
+    cfgs = [resolve(method, env, seed, "small", variant, {**TOY_LEARNING, **(overrides or {})}) for seed in seeds]
+    suites = [make_suite(env, c.seed, c.suite) for c in cfgs]
+    probe = suites[0].make_env()
+    agent = get_method(method).build_seeds(cfgs[0].algo, probe.obs_dim, probe.act_dim, seeds, torch.device("cpu"))
+    trainer = make_trainer(cfgs, suites, agent)
+    while trainer.iteration < cfgs[0].schedule.num_iterations:
         trainer.run_iteration(time.perf_counter)
-    episodes = cfg.protocol.episodes_per_trial
-    prior_only = dataclasses.replace(cfg.protocol, num_prior_episodes=episodes)
+    episodes = cfgs[0].protocol.episodes_per_trial
+    prior_only = dataclasses.replace(cfgs[0].protocol, num_prior_episodes=episodes)
     scores = [
-        evaluate(
+        evaluate_seeds(
             agent,
             trainer.vec,
-            suite.test_tasks,
+            [s.test_tasks for s in suites],
             protocol,
-            numpy_stream(seed, "test-eval"),
-            torch_stream(seed, "test-eval"),
-        ).ret
-        for protocol in (cfg.protocol, prior_only)
+            [numpy_stream(seed, "test-eval") for seed in seeds],
+            [torch_stream(seed, "test-eval") for seed in seeds],
+        )
+        for protocol in (cfgs[0].protocol, prior_only)
     ]
     trainer.close()
-    return LearningResult(float(scores[0]), float(scores[1]), time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    return [LearningResult(float(a.ret), float(p.ret), seconds) for a, p in zip(*scores, strict=True)]

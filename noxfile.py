@@ -69,7 +69,7 @@ def tune(session: nox.Session) -> None:
 @nox.session
 def bench(session: nox.Session) -> None:
     """Speed figures for this machine: raw env steps/s, collector against raw stepping, gradient steps/s
-    against a plain-torch SAC and PPO learn times. Arguments go to bench/grad_steps.py; ``--quick`` (a
+    against a plain-torch SAC and PPO learn times, and what K seeds in one batched agent cost. Arguments go to bench/grad_steps.py; ``--quick`` (a
     few steps each, under a minute per script) and ``--device X`` also to the other two, e.g.
     ``nox -s bench -- --quick`` or ``nox -s bench -- --device cuda --precision bf16``."""
     args = session.posargs
@@ -78,3 +78,4 @@ def bench(session: nox.Session) -> None:
     session.run(PY, "bench/env_speed.py", *quick)
     session.run(PY, "bench/collect_speed.py", *quick, *device)
     session.run(PY, "bench/grad_steps.py", *args)
+    session.run(PY, "bench/seed_batch.py", *quick, *device)

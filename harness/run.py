@@ -145,7 +145,7 @@ def run_seeds(cfgs: Sequence[RunConfig], opts: RunOptions) -> list[RunOutcome]:
     todo = [i for i in range(len(cfgs)) if i not in outcomes]
     locks: list[FileLock] = []
     try:
-        for i in todo:
+        for i in sorted(todo, key=lambda i: cfgs[i].seed):  # one order for every process: no lock cycle
             locks.append(_lock(cfgs[i], opts))
         outcomes.update(_run_locked([cfgs[i] for i in todo], todo, opts, [trackers[i] for i in todo], device))
     finally:

@@ -7,6 +7,7 @@ methods never touch environments, trackers or files.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -63,11 +64,12 @@ class MetaAgent(Protocol):
     device: torch.device
     """Where the agent's networks and tensors live: its training generator's device (docs/device.md)."""
 
-    def reset(self, num_envs: int, generator: torch.Generator) -> None:
+    def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
         """New tasks in all E slots: empty online context, z sampled from the prior.
 
         Every acting draw (z samples, action noise) until the next ``reset`` comes from
-        ``generator``, so evaluation and collection use their own streams.
+        ``generator``, so evaluation and collection use their own streams. An agent of K seeds
+        (`metacard.core.seeds`) takes one generator per seed and E = K × slots, seed-major.
         """
 
     def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:

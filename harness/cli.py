@@ -356,7 +356,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         resolve(args.method, args.env, seed, args.budget, args.variant, overrides, args.threads, args.precision)
         for seed in seeds
     ]
-    if len(cfgs) > 1 and get_method(args.method).family != "off-policy":
+    if len(cfgs) > 1 and not get_method(args.method).trains_seeds_together:
         raise ValueError(f"--seeds trains SAC-family methods only; run {args.method} once per --seed")
     if args.print_config or args.dry_run:
         for cfg in cfgs:

@@ -346,7 +346,7 @@ def seed_groups(cells: Sequence[Cell], indices: Sequence[int], batch_seeds: bool
     groups: dict[Any, list[int]] = {}
     for i in indices:
         cfg = cells[i].config
-        batchable = batch_seeds and get_method(cfg.method).family == "off-policy"
+        batchable = batch_seeds and get_method(cfg.method).trains_seeds_together
         groups.setdefault(to_json(replace(cfg, seed=0)) if batchable else i, []).append(i)
     return [sorted(group, key=lambda i: cells[i].seed) for group in groups.values()]
 

@@ -148,7 +148,7 @@ def _worker_entry(share: _Share) -> None:
 def tune(spec: TuneSpec, opts: StudyOptions) -> TuneResult:
     """Run ``opts.trials`` more trials of the study over ``opts.workers`` processes, then summarise."""
     resolve_device(opts.device)  # an unavailable device is refused before any study or run exists
-    if opts.trial_seeds and get_method(spec.method).family != "off-policy":
+    if opts.trial_seeds and not get_method(spec.method).trains_seeds_together:
         raise ValueError(f"--trial-seeds trains SAC-family methods only; {spec.method} trains one seed per process")
     evals = validate(spec)
     spec, notes = drop_inert(spec)  # before the study exists: its stored signature lists what is searched

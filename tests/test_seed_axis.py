@@ -14,6 +14,7 @@ import torch
 from harness.config import resolve
 from harness.registry import get_method
 from harness.suites import make_suite
+from metacard.core.seeds import merge_states, split_state
 from metacard.core.types import DataSpec, TrainBatch, TransitionBatch
 
 SEED_AXIS_METHODS = ("pearl", "sac", "oracle", "metacard", "sfc", "ccm")
@@ -121,3 +122,42 @@ def test_a_batched_agent_acts_per_seed_with_each_seeds_networks(method: str) -> 
         alone = spec.build_seeds(cfg.algo, obs_dim, 2, [seed], torch.device("cpu"))
         alone.reset(e, torch.Generator().manual_seed(10 + seed))
         np.testing.assert_allclose(got[k * e : (k + 1) * e], alone.act(obs[k * e : (k + 1) * e], False), atol=TOL)
+
+
+def _flat_tensors(state, prefix: str = "") -> dict[str, torch.Tensor]:
+    if isinstance(state, dict):
+        return {k: v for key, sub in state.items() for k, v in _flat_tensors(sub, f"{prefix}{key}.").items()}
+    if isinstance(state, list | tuple):
+        return {k: v for i, sub in enumerate(state) for k, v in _flat_tensors(sub, f"{prefix}{i}.").items()}
+    return {prefix: state} if isinstance(state, torch.Tensor) else {}
+
+
+@pytest.mark.parametrize("method", SEED_AXIS_METHODS)
+def test_a_seeds_slice_of_the_state_is_its_lone_state_and_merging_the_slices_restores_the_batch(method: str) -> None:
+    spec, cfg, obs_dim = _setup(method)
+    data = _data(method, list(SEEDS))[:1]
+    together = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
+    _train(together, data)
+    state = together.state_dict()
+    slices = [split_state(state, k, len(SEEDS)) for k in range(len(SEEDS))]
+    alone = spec.build_seeds(cfg.algo, obs_dim, 2, [SEEDS[1]], torch.device("cpu"))
+    _train(alone, [[data[0][1]]])
+    mine, lone = _flat_tensors(slices[1]), _flat_tensors(alone.state_dict())
+    assert mine.keys() == lone.keys()
+    for name, t in lone.items():
+        if t.is_floating_point():
+            torch.testing.assert_close(mine[name], t, atol=TOL, rtol=TOL, msg=name)
+        else:
+            assert torch.equal(mine[name], t), name  # generator states, counters
+    merged = _flat_tensors(merge_states(slices))
+    assert all(torch.equal(merged[n], t) for n, t in _flat_tensors(state).items())
+    further = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
+    _train(further, _data(method, list(SEEDS))[:2])
+    with pytest.raises(ValueError, match="different steps"):  # Adam's step count: 1 in one, 2 in the other
+        merge_states([slices[0], split_state(further.state_dict(), 0, len(SEEDS))])
+
+
+def test_on_policy_methods_refuse_several_seeds_in_one_agent() -> None:
+    spec, cfg, obs_dim = _setup("rl2")
+    with pytest.raises(ValueError, match="one seed per process"):
+        spec.build_seeds(cfg.algo, obs_dim, 2, [0, 1], torch.device("cpu"))

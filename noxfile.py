@@ -69,9 +69,10 @@ def tune(session: nox.Session) -> None:
 @nox.session
 def bench(session: nox.Session) -> None:
     """Speed figures for this machine: raw env steps/s, collector against raw stepping, gradient steps/s
-    against a plain-torch SAC and PPO learn times, and what K seeds in one batched agent cost. Arguments go to bench/grad_steps.py; ``--quick`` (a
-    few steps each, under a minute per script) and ``--device X`` also to the other two, e.g.
-    ``nox -s bench -- --quick`` or ``nox -s bench -- --device cuda --precision bf16``."""
+    against a plain-torch SAC and PPO learn times, and what K seeds in one batched agent cost. Arguments
+    go to bench/grad_steps.py; ``--quick`` (a few steps each, under a minute per script) also to the
+    others and ``--device X`` to all but env_speed, e.g. ``nox -s bench -- --quick`` or
+    ``nox -s bench -- --device cuda --precision bf16``."""
     args = session.posargs
     quick = ["--quick"] if "--quick" in args else []
     device = args[args.index("--device") : args.index("--device") + 2] if "--device" in args else []

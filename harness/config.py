@@ -59,6 +59,12 @@ class RunConfig:
     def config_hash(self) -> str:
         return json_hash(to_json(self))
 
+    @property
+    def cell_key(self) -> str:
+        """The canonical JSON of the config with its seed set to 0: equal exactly for the seeds of one cell,
+        the configs that can train together as one batched agent (issue #11)."""
+        return to_json(dataclasses.replace(self, seed=0))
+
     def params(self) -> dict[str, Any]:
         """Flattened config for MLflow params."""
         return {k: str(v) for k, v in flatten(self).items()}

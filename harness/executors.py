@@ -341,13 +341,12 @@ def seed_groups(cells: Sequence[Cell], indices: Sequence[int], batch_seeds: bool
     order: `harness.run.run_seeds` takes the locks in that order, so two grids waiting for each other's
     seeds (``wait_for_lock``) never hold one lock each."""
     from harness.registry import get_method
-    from metacard.core.config import to_json
 
     groups: dict[Any, list[int]] = {}
     for i in indices:
         cfg = cells[i].config
         batchable = batch_seeds and get_method(cfg.method).trains_seeds_together
-        groups.setdefault(to_json(replace(cfg, seed=0)) if batchable else i, []).append(i)
+        groups.setdefault(cfg.cell_key if batchable else i, []).append(i)
     return [sorted(group, key=lambda i: cells[i].seed) for group in groups.values()]
 
 

@@ -12,7 +12,6 @@ then resumed. Runs the harness ends early carry the reason in tag ``harness.end_
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import socket
@@ -160,8 +159,7 @@ def _check_batchable(cfgs: Sequence[RunConfig]) -> None:
     seeds = [c.seed for c in cfgs]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"each seed once: got {seeds}")
-    same = {to_json(dataclasses.replace(c, seed=cfgs[0].seed)) for c in cfgs}
-    if len(same) != 1:
+    if len({c.cell_key for c in cfgs}) != 1:
         raise ValueError("seeds trained together must share every config value but the seed")
 
 
@@ -259,7 +257,7 @@ def _train_batch(
         for _, c, tracker, got in batch:
             if got is None:
                 tracker.log_dict(json.loads(to_json(c)), "config.json")
-        metrics = _train(cfgs, opts, trainer, trackers, paths)
+        metrics = _train(cfgs, opts, trainer, trackers, paths, sum(int(st["env_steps"]) for st in states))
     except KeyboardInterrupt:
         for tracker in started:
             tracker.end(tracker.run_id, "KILLED", "interrupted (SIGINT); rerun the same command to resume")
@@ -350,15 +348,20 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _train(
-    cfgs: list[RunConfig], opts: RunOptions, trainer: Trainer, trackers: list[Tracker], paths: list[Path]
+    cfgs: list[RunConfig],
+    opts: RunOptions,
+    trainer: Trainer,
+    trackers: list[Tracker],
+    paths: list[Path],
+    env_steps: int,
 ) -> list[dict[str, float]]:
-    """Iterate to the end; log every seed's metrics to its own run; the last metrics per seed."""
+    """Iterate to the end from ``env_steps`` (all seeds' so far); log every seed's metrics to its own run;
+    the last metrics per seed."""
     cfg, sch, k = cfgs[0], cfgs[0].schedule, len(cfgs)
     seeds = f" seed {cfg.seed}" if k == 1 else f" seeds {','.join(str(c.seed) for c in cfgs)}"
-    states = trainer.state_dicts()
     bar = tqdm(
         total=trainer.total_env_steps() * k,
-        initial=sum(int(st["env_steps"]) for st in states),
+        initial=env_steps,
         unit="step",
         disable=not opts.progress,
         file=sys.stderr,

@@ -1,36 +1,38 @@
 """The PPO core shared by RL² and variBAD: GAE, the clipped losses, one update routine, and the
-acting pieces both recurrent agents need (Gaussian head, running normalisers, trial inputs).
+acting pieces both recurrent agents need (sampling, trial inputs); their networks and running
+normalisers are in `baselines.recurrent`.
 
 References (../shared/reference/algorithms.md §3.5, §4): variBAD's ``algorithms/ppo.py`` (clipped
 surrogate; Huber value loss clipped to the same range, halved, times the value coefficient;
 entropy bonus; advantages normalised over the whole batch; gradient-norm clip 0.5) and its GAE
 with "proper time limits" (a time-limit cut bootstraps, a true terminal does not).
 
-Shapes: B sequences (trials) of T steps; per-step scalars are [B, T], vectors [B, T, *].
-Trials are zero-padded to the longest one; ``mask`` [B, T] is 1.0 on real steps.
+Shapes: K seeds (docs/seeds.md) of B sequences (trials) of T steps; per-step scalars are [K, B, T],
+vectors [K, B, T, *]. Trials are zero-padded to the longest one; ``mask`` is 1.0 on real steps. The
+math (`gae`, `ppo_losses`, `normalize`, ...) reduces over the last two dims, so it is the same for any
+leading dims: [K, B, T] gives one value per seed [K], and no statistic mixes two seeds.
 
 Device (docs/device.md): everything here works on its inputs' device and reads nothing back to
-the host; the statistics of an update are 0-dim tensors. The one data-dependent shape of an
-update is the set of real steps (`real_rows`), found once per ``learn``.
+the host; the statistics of an update are [K] tensors, one value per seed. Nothing in an update has a data-dependent
+shape: the running statistics weight samples by the mask instead of selecting them.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from baselines.recurrent import RunningMeanStd, clip_grad_norms
+from metacard.core import seeds
 from metacard.core.config import check
 from metacard.core.protocols import TrialBatch
-
-LOG_STD_MIN = math.log(1e-6)  # variBAD's minimum policy std
-LOG_STD_MAX = 2.0
 
 
 @dataclass(frozen=True)
@@ -94,14 +96,19 @@ def set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
-    """Mean of ``x`` over the entries where ``mask`` is 1 (same shape)."""
-    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+    """Mean of ``x`` [..., B, T] over the entries where ``mask`` (same shape) is 1: [...]."""
+    return (x * mask).sum((-2, -1)) / mask.sum((-2, -1)).clamp_min(1.0)
+
+
+def _per_trial_dims(x: Tensor) -> Tensor:
+    """A [...] statistic broadcastable against [..., B, T]."""
+    return x[..., None, None]
 
 
 @dataclass(frozen=True)
 class Advantages:
-    advantages: Tensor  # [B, T] GAE(γ, λ)
-    returns: Tensor  # [B, T] value targets: advantages + values (the λ-returns)
+    advantages: Tensor  # [..., B, T] GAE(γ, λ)
+    returns: Tensor  # [..., B, T] value targets: advantages + values (the λ-returns)
 
 
 def gae(
@@ -113,7 +120,7 @@ def gae(
     discount: float,
     gae_lambda: float,
 ) -> Advantages:
-    """Generalised advantage estimation (Schulman et al. 2016, Eq. 16) on [B, T] sequences.
+    """Generalised advantage estimation (Schulman et al. 2016, Eq. 16) on [..., B, T] sequences.
 
     The value of the state after step t is taken as
       * 0 where ``terminated[t]`` (s_{t+1} is a true terminal state: nothing to bootstrap);
@@ -124,16 +131,16 @@ def gae(
     episode boundary. Termination wins where both flags are set.
     """
     term, trunc = terminated.bool(), truncated.bool() & ~terminated.bool()
-    next_values = torch.cat([values[:, 1:], bootstrap[:, -1:]], dim=1)
+    next_values = torch.cat([values[..., 1:], bootstrap[..., -1:]], dim=-1)
     next_values = torch.where(trunc, bootstrap, next_values)
     next_values = torch.where(term, torch.zeros_like(next_values), next_values)
     deltas = rewards + discount * next_values - values
     carry = discount * gae_lambda * (~(term | trunc)).to(rewards.dtype)
     advantages = torch.zeros_like(rewards)
-    running = torch.zeros_like(rewards[:, 0])
-    for t in reversed(range(rewards.shape[1])):  # a reverse scan, once per update (not per epoch)
-        running = deltas[:, t] + carry[:, t] * running
-        advantages[:, t] = running
+    running = torch.zeros_like(rewards[..., 0])
+    for t in reversed(range(rewards.shape[-1])):  # a reverse scan, once per update (not per epoch)
+        running = deltas[..., t] + carry[..., t] * running
+        advantages[..., t] = running
     return Advantages(advantages, advantages + values)
 
 
@@ -160,7 +167,7 @@ def ppo_losses(
     mask: Tensor,
     cfg: PPOConfig,
 ) -> PPOLosses:
-    """The PPO-clip terms (Schulman et al. 2017, Eq. 7 and 9), masked means over [B, T] steps."""
+    """The PPO-clip terms (Schulman et al. 2017, Eq. 7 and 9), masked means over the [..., B, T] steps: [...]."""
     log_ratio = log_prob - old_log_prob
     ratio = log_ratio.exp()
     surrogate = torch.min(ratio * advantages, ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * advantages)
@@ -183,114 +190,58 @@ def ppo_losses(
 
 def normalize(x: Tensor, mask: Tensor) -> Tensor:
     """Standardise ``x`` with the mean and std of its masked entries (padding stays whatever it was × 1/std)."""
-    mean = masked_mean(x, mask)
-    var = masked_mean((x - mean).pow(2), mask)
+    mean = _per_trial_dims(masked_mean(x, mask))
+    var = _per_trial_dims(masked_mean((x - mean).pow(2), mask))
     return (x - mean) / (var.sqrt() + 1e-8)
 
 
 def explained_variance(values: Tensor, returns: Tensor, mask: Tensor) -> Tensor:
-    """1 − Var(R − V) / Var(R) over real steps (0-dim); 1 is a perfect critic, ≤ 0 no better than a
-    constant, NaN where the returns do not vary."""
-    var_r = masked_mean((returns - masked_mean(returns, mask)).pow(2), mask)
+    """1 − Var(R − V) / Var(R) over real steps ([...] of [..., B, T]); 1 is a perfect critic, ≤ 0 no better
+    than a constant, NaN where the returns do not vary."""
+    var_r = masked_mean((returns - _per_trial_dims(masked_mean(returns, mask))).pow(2), mask)
     res = returns - values
-    var_res = masked_mean((res - masked_mean(res, mask)).pow(2), mask)
+    var_res = masked_mean((res - _per_trial_dims(masked_mean(res, mask))).pow(2), mask)
     return torch.where(var_r > 0, 1.0 - var_res / var_r, torch.full_like(var_r, float("nan")))
 
 
-def real_rows(mask: Tensor) -> Tensor:
-    """Flat indices [n] of the real steps of ``mask`` [B, T], in row-major order: ``x.flatten(0, 1)[rows]``
-    is ``x[mask.bool()]``. Its length is data-dependent, so on CUDA this is a host sync: call it once
-    per ``learn`` and reuse it (``rows.numel()`` is then the number of real steps, known on the host)."""
-    return mask.flatten().nonzero().squeeze(1)
-
-
-# ---- running statistics ------------------------------------------------------------------------
-
-
-class RunningMeanStd:
-    """Running mean and variance of [N, D] samples (Chan et al.'s parallel update), in float64 on ``device``;
-    the sample count is a host float (it depends only on shapes)."""
-
-    def __init__(self, dim: int, device: torch.device | str = "cpu") -> None:
-        self.device = torch.device(device)
-        self.mean = torch.zeros(dim, dtype=torch.float64, device=self.device)
-        self.var = torch.ones(dim, dtype=torch.float64, device=self.device)
-        self.count = 1e-4  # as in OpenAI baselines: the first batch almost replaces the (0, 1) init
-        self._refresh()
-
-    def _refresh(self) -> None:
-        # float32 copies, so normalising at every acting step costs two ops
-        self._mean32 = self.mean.float()
-        self._std32 = (self.var + 1e-8).sqrt().float()
-
-    def update(self, x: Tensor) -> None:
-        x = x.reshape(-1, self.mean.shape[0]).to(torch.float64)
-        if x.shape[0] == 0:
-            return
-        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
-        delta = batch_mean - self.mean
-        total = self.count + n
-        m2 = self.var * self.count + batch_var * n + delta.pow(2) * self.count * n / total
-        self.mean = self.mean + delta * n / total
-        self.var = m2 / total
-        self.count = total
-        self._refresh()
-
-    def normalize(self, x: Tensor, clip: float = 10.0) -> Tensor:
-        """(x − mean) / sqrt(var + 1e-8) for float32 x, clipped to ±clip."""
-        return ((x - self._mean32) / self._std32).clamp(-clip, clip)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        # checkpoints load onto the CPU: the statistics go back to the normaliser's device
-        self.mean, self.var = state["mean"].to(self.device, copy=True), state["var"].to(self.device, copy=True)
-        self.count = float(state["count"])
-        self._refresh()
-
-
-def scale_rewards(
-    rewards: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOConfig, rows: Tensor | None = None
-) -> Tensor:
-    """VecNormalize-style reward scaling for PPO: update the running variance of the discounted
-    return ret_t = γ·ret_{t−1} + r_t (zero at each trial start), then return r / std(ret), clipped.
-    ``rows``: `real_rows` of ``mask``, if the caller already has them."""
+def scale_rewards(rewards: Tensor, mask: Tensor, rms: RunningMeanStd, cfg: PPOConfig) -> Tensor:
+    """VecNormalize-style reward scaling for PPO, per seed: update seed k's running variance of the
+    discounted return ret_t = γ·ret_{t−1} + r_t (zero at each trial start) with its real steps, then
+    return r / std(ret), clipped. ``rewards``, ``mask`` [K, B, T]."""
     if not cfg.normalize_rewards:
         return rewards
-    ret = torch.zeros_like(rewards[:, 0])
+    ret = torch.zeros_like(rewards[..., 0])
     rets = torch.zeros_like(rewards)
-    for t in range(rewards.shape[1]):  # a forward scan, once per update
-        ret = cfg.discount * ret + rewards[:, t]
-        rets[:, t] = ret
-    rows = real_rows(mask) if rows is None else rows
-    rms.update(rets.flatten()[rows].reshape(-1, 1))
-    scale = (rms.var[0] + 1e-8).sqrt()  # a 0-dim tensor, not a float: no sync (the same numbers on the CPU)
-    return (rewards / scale).clamp(-cfg.reward_clip, cfg.reward_clip)
+    for t in range(rewards.shape[-1]):  # a forward scan, once per update
+        ret = cfg.discount * ret + rewards[..., t]
+        rets[..., t] = ret
+    rms.update(rets[..., None], mask)
+    scale = (rms.var[:, 0] + 1e-8).sqrt().to(rewards.dtype)  # [K] tensors, not floats: no sync
+    return (rewards / _per_trial_dims(scale)).clamp(-cfg.reward_clip, cfg.reward_clip)
 
 
 # ---- trials as sequences --------------------------------------------------------------------------
 
 
 def trial_last_step(mask: Tensor) -> Tensor:
-    """[B, T] 1.0 at the last real step of each trial."""
-    after = F.pad(mask[:, 1:], (0, 1))
+    """[..., B, T] 1.0 at the last real step of each trial."""
+    after = F.pad(mask[..., 1:], (0, 1))
     return mask * (1.0 - after)
 
 
 def previous_step(trials: TrialBatch) -> tuple[Tensor, Tensor, Tensor]:
-    """What a recurrent agent knows at step t besides s_t: (a_{t−1} [B, T, A], r_{t−1} [B, T, 1],
-    new_episode_t [B, T, 1]), zero at t = 0; new_episode_t = 1 where step t opens the 2nd, 3rd, ...
+    """What a recurrent agent knows at step t besides s_t: (a_{t−1} [..., T, A], r_{t−1} [..., T, 1],
+    new_episode_t [..., T, 1]), zero at t = 0; new_episode_t = 1 where step t opens the 2nd, 3rd, ...
     episode of the trial (the previous step ended an episode)."""
-    prev_act = F.pad(trials.act[:, :-1], (0, 0, 1, 0))
-    prev_rew = F.pad(trials.rew[:, :-1], (1, 0)).unsqueeze(-1)
-    new_episode = F.pad(trials.episode_end[:, :-1], (1, 0)).unsqueeze(-1)
+    prev_act = F.pad(trials.act[..., :-1, :], (0, 0, 1, 0))
+    prev_rew = F.pad(trials.rew[..., :-1], (1, 0)).unsqueeze(-1)
+    new_episode = F.pad(trials.episode_end[..., :-1], (1, 0)).unsqueeze(-1)
     return prev_act, prev_rew, new_episode
 
 
 @dataclass(frozen=True)
 class PPOData:
-    """Everything one PPO update needs besides the networks: all [B, T]."""
+    """Everything one PPO update needs besides the networks: all [K, B, T]."""
 
     old_log_prob: Tensor
     old_values: Tensor
@@ -306,16 +257,15 @@ def prepare_trials(
     mask: Tensor,
     rms: RunningMeanStd,
     cfg: PPOConfig,
-    rows: Tensor | None = None,
 ) -> PPOData:
     """Advantages and value targets for whole trials, each one long episode of the BAMDP.
 
     Episode boundaries inside a trial are not boundaries for GAE (RL², garage
     ``_concatenate_episodes``; variBAD's ``done`` is the BAMDP's): returns and advantages flow
     across them. The trial's last step is terminal: the meta-objective is the return of a
-    fixed number of episodes, nothing follows it. ``rows``: `real_rows` of ``mask``, if known.
+    fixed number of episodes, nothing follows it. Every input is [K, B, T]; each seed is its own.
     """
-    scaled = scale_rewards(rewards, mask, rms, cfg, rows) * mask
+    scaled = scale_rewards(rewards, mask, rms, cfg) * mask
     values = values * mask
     end = trial_last_step(mask)
     adv = gae(scaled, values, end, torch.zeros_like(end), torch.zeros_like(values), cfg.discount, cfg.gae_lambda)
@@ -324,7 +274,13 @@ def prepare_trials(
 
 
 Evaluate = Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]
-"""Trial indices [n] -> (log π(u_t | ·) [n, T], entropy [n, T], V [n, T]) under the current parameters."""
+"""Trial indices [K, n] (seed k's trials ``index[k]``) -> (log π(u_t | ·), entropy, V), each [K, n, T], under
+the current parameters."""
+
+
+def take_trials(x: Tensor, index: Tensor) -> Tensor:
+    """Seed k's trials ``index[k]``: x [K, B, *], index [K, n] -> [K, n, *]."""
+    return x[torch.arange(x.shape[0], device=x.device)[:, None], index]
 
 
 def ppo_update(
@@ -335,34 +291,39 @@ def ppo_update(
     cfg: PPOConfig,
     num_epochs: int,
     num_minibatches: int,
-    generator: torch.Generator,
+    generators: Sequence[torch.Generator],
 ) -> dict[str, Tensor]:
     """``num_epochs`` passes over the trials in ``num_minibatches`` shuffled minibatches of whole
     trials (recurrent PPO keeps sequences intact); one Adam step per minibatch on ``params`` only.
 
-    Returns the means over the minibatch steps as 0-dim tensors, with no host sync (issue #10); they
+    Seeds step together and stay apart: seed k shuffles with ``generators[k]``, its loss is its own
+    (the sum over seeds is what is differentiated, so each gets its own gradient) and its gradients
+    are clipped on their own norm (`clip_grad_norms`). ``params`` are [K, ...] (`baselines.recurrent`).
+
+    Returns the means over the minibatch steps as [K] tensors, with no host sync (issue #10); they
     are summed in float64, which is exactly what summing Python floats did before."""
-    num_trials = data.mask.shape[0]
+    num_trials = data.mask.shape[1]
     check(1 <= num_minibatches <= num_trials, f"{num_minibatches} minibatches for {num_trials} trials")
     sums: dict[str, Tensor] = {}
     steps = 0
     for _ in range(num_epochs):
-        for index in torch.randperm(num_trials, generator=generator, device=generator.device).chunk(num_minibatches):
+        order = torch.stack([torch.randperm(num_trials, generator=g, device=g.device) for g in generators])
+        for index in order.chunk(num_minibatches, dim=1):
             log_prob, entropy, values = evaluate(index)
             losses = ppo_losses(
                 log_prob,
-                data.old_log_prob[index],
-                data.advantages[index],
+                take_trials(data.old_log_prob, index),
+                take_trials(data.advantages, index),
                 values,
-                data.old_values[index],
-                data.returns[index],
+                take_trials(data.old_values, index),
+                take_trials(data.returns, index),
                 entropy,
-                data.mask[index],
+                take_trials(data.mask, index),
                 cfg,
             )
             optimizer.zero_grad()
-            losses.total(cfg).backward(inputs=params)  # only the networks PPO owns receive gradients
-            grad_norm = nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            losses.total(cfg).sum().backward(inputs=params)  # only the networks PPO owns receive gradients
+            grad_norm = clip_grad_norms(params, cfg.max_grad_norm)
             optimizer.step()
             step = {
                 "loss/policy": losses.policy,
@@ -384,54 +345,6 @@ def ppo_update(
 # ---- acting pieces ----------------------------------------------------------------------------
 
 
-def tanh_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int | None = None, out_gain: float = 1.0) -> nn.Sequential:
-    """Linear+tanh layers (orthogonal init, gain √2, zero bias), then an optional linear output (gain ``out_gain``)."""
-    layers: list[nn.Module] = []
-    dims = (in_dim, *hidden)
-    for a, b in zip(dims[:-1], dims[1:]):
-        layers += [_orthogonal(nn.Linear(a, b), math.sqrt(2.0)), nn.Tanh()]
-    if out_dim is not None:
-        layers.append(_orthogonal(nn.Linear(dims[-1], out_dim), out_gain))
-    return nn.Sequential(*layers)
-
-
-def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.zeros_(layer.bias)
-    return layer
-
-
-def gru_step(gru: nn.GRU, x: Tensor, h: Tensor) -> Tensor:
-    """One step of a 1-layer ``gru`` for E slots, [E, I], [E, H] -> [E, H]: the cell with the
-    module's own weights (a third of the cost of a length-1 ``gru`` call); ``gru`` over whole
-    sequences computes the same function."""
-    return torch.gru_cell(x, h, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
-
-
-def init_gru(gru: nn.GRU) -> nn.GRU:
-    """Orthogonal weights and zero biases (variBAD's encoder)."""
-    for name, p in gru.named_parameters():
-        if "weight" in name:
-            nn.init.orthogonal_(p)
-        else:
-            nn.init.zeros_(p)
-    return gru
-
-
-class DiagGaussianHead(nn.Module):
-    """π(u | features) = N(mean(features), diag(σ²)) with a state-independent learnable log σ
-    (variBAD, garage). The env receives clip(u, −1, 1); PPO's ratios use the density of u."""
-
-    def __init__(self, in_dim: int, act_dim: int, init_std: float) -> None:
-        super().__init__()
-        self.mean = _orthogonal(nn.Linear(in_dim, act_dim), 0.01)
-        self.log_std = nn.Parameter(torch.full((act_dim,), math.log(init_std)))
-
-    def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
-        mean = self.mean(features)
-        return mean, self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).expand_as(mean)
-
-
 def gaussian_log_prob(u: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
     """log N(u; mean, σ²) summed over the action dim: [..., A] -> [...]."""
     return (-0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -442,26 +355,41 @@ def gaussian_entropy(log_std: Tensor) -> Tensor:
     return (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
 
 
-def sample_action(mean: Tensor, log_std: Tensor, deterministic: bool, generator: torch.Generator) -> Tensor:
-    """u = mean (deterministic) or mean + σ·ε, ε ~ N(0, I) drawn from ``generator``."""
+def sample_action(
+    mean: Tensor, log_std: Tensor, deterministic: bool, generators: Sequence[torch.Generator | None]
+) -> Tensor:
+    """u = mean (deterministic) or mean + σ·ε for [K, E, A], seed k's ε ~ N(0, I) drawn from ``generators[k]``
+    (zeros, and no draw, for a seed given None: `metacard.core.seeds.randn`)."""
     if deterministic:
         return mean
-    return mean + log_std.exp() * torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+    return mean + log_std.exp() * seeds.randn(mean.shape[1:], generators, mean.dtype, mean.device)
+
+
+def drawing_generators(
+    generators: Sequence[torch.Generator], active: np.ndarray | None
+) -> list[torch.Generator | None]:
+    """Each seed's acting generator, or None for a seed none of whose slots (``active`` [K·E], seed-major) is
+    active: as in a lone run, all of a seed's slots draw while any of them steps, and none once all are done."""
+    if active is None:
+        return list(generators)
+    drawing = np.asarray(active).reshape(len(generators), -1).any(axis=1)
+    return [g if on else None for g, on in zip(generators, drawing, strict=True)]
 
 
 def host_actions(u: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """The raw samples u [E, A] fetched to the host in one copy, and the actions the envs execute,
-    clip(u, −1, 1) (computed there: the same numbers as clamping on the device)."""
-    raw = u.cpu().numpy()
+    """The raw samples u [K, E, A] fetched to the host in one copy as [K·E, A] (seed-major slots), and the
+    actions the envs execute, clip(u, −1, 1) (computed there: the same numbers as clamping on the device)."""
+    raw = u.flatten(0, 1).cpu().numpy()
     return raw, np.clip(raw, -1.0, 1.0)
 
 
-def step_to_device(device: torch.device, *arrays: np.ndarray) -> tuple[Tensor, ...]:
-    """Per-slot arrays of one env step ([E] or [E, d_i]) as float32 tensors [E, d_i] on ``device``,
-    moved in one host→device copy (concatenated on the host, split on the device)."""
+def step_to_device(device: torch.device, num_seeds: int, *arrays: np.ndarray) -> tuple[Tensor, ...]:
+    """Per-slot arrays of one env step ([K·E] or [K·E, d_i], seed-major slots) as float32 tensors
+    [K, E, d_i] on ``device``, moved in one host→device copy (concatenated on the host, split on the device)."""
     parts = [np.asarray(a, np.float32).reshape(len(a), -1) for a in arrays]
     both = torch.as_tensor(np.concatenate(parts, axis=1), device=device)
-    return tuple(both.split([p.shape[1] for p in parts], dim=1))
+    both = both.view(num_seeds, -1, both.shape[1])
+    return tuple(both.split([p.shape[1] for p in parts], dim=2))
 
 
 class RawActionRecorder:

@@ -15,6 +15,7 @@ Reference: lmzintgraf/varibad (../shared/reference/algorithms.md §3, docs/metho
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -24,30 +25,30 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from baselines.ppo import (
-    DiagGaussianHead,
     PPOConfig,
     RawActionRecorder,
-    RunningMeanStd,
+    drawing_generators,
     gaussian_entropy,
     gaussian_log_prob,
-    gru_step,
     host_actions,
-    init_gru,
     learning_rate,
+    masked_mean,
     ppo_update,
     prepare_trials,
     previous_step,
-    real_rows,
     sample_action,
     set_learning_rate,
     step_to_device,
-    tanh_mlp,
+    take_trials,
 )
+from baselines.recurrent import DiagGaussianHead, RunningMeanStd, SeedGRU, TanhMLP, clip_grad_norms, seed_linear
+from metacard.core import seeds
 from metacard.core.config import check
-from metacard.core.device import restore_generator
+from metacard.core.device import restore_generators
 from metacard.core.method import MethodSpec, TaskChanges
 from metacard.core.nets import MLP
 from metacard.core.protocols import NO_REPLAY, TrialBatch
+from metacard.core.seeds import acting_generators, merge_modules
 from metacard.core.types import TrainBatch, TransitionBatch
 
 
@@ -127,57 +128,55 @@ class VariBADConfig:
 
 
 class RecurrentEncoder(nn.Module):
-    """q(m | τ_{:t}) = N(μ(h_t), diag exp(log σ²(h_t))), h_t = GRU(h_{t−1}, embed(a_{t−1}, s_t ⊕ d, r_{t−1}))."""
+    """q(m | τ_{:t}) = N(μ(h_t), diag exp(log σ²(h_t))), h_t = GRU(h_{t−1}, embed(a_{t−1}, s_t ⊕ d, r_{t−1})).
+    Every layer has a leading seed axis (`baselines.recurrent`): inputs [K, *, ·], ``seed`` picks one."""
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: VariBADConfig) -> None:
         super().__init__()
         self.hidden_size = cfg.encoder_hidden
-        self.state_embed = nn.Linear(obs_dim + 1, cfg.state_embed)
-        self.action_embed = nn.Linear(act_dim, cfg.action_embed)
-        self.reward_embed = nn.Linear(1, cfg.reward_embed)
-        self.gru = init_gru(
-            nn.GRU(cfg.state_embed + cfg.action_embed + cfg.reward_embed, cfg.encoder_hidden, batch_first=True)
-        )
-        self.mu = nn.Linear(cfg.encoder_hidden, cfg.latent_dim)
-        self.logvar = nn.Linear(cfg.encoder_hidden, cfg.latent_dim)
+        self.state_embed = seed_linear(obs_dim + 1, cfg.state_embed)
+        self.action_embed = seed_linear(act_dim, cfg.action_embed)
+        self.reward_embed = seed_linear(1, cfg.reward_embed)
+        self.gru = SeedGRU(cfg.state_embed + cfg.action_embed + cfg.reward_embed, cfg.encoder_hidden)
+        self.mu = seed_linear(cfg.encoder_hidden, cfg.latent_dim)
+        self.logvar = seed_linear(cfg.encoder_hidden, cfg.latent_dim)
 
-    def inputs(self, act: Tensor, next_obs: Tensor, rew: Tensor, new_episode: Tensor) -> Tensor:
-        """One transition per step: [*, A], [*, O], [*, 1], [*, 1] -> GRU input [*, I]."""
+    def inputs(
+        self, act: Tensor, next_obs: Tensor, rew: Tensor, new_episode: Tensor, seed: int | None = None
+    ) -> Tensor:
+        """One transition per step: [K, *, A], [K, *, O], [K, *, 1], [K, *, 1] -> GRU input [K, *, I]."""
         return torch.cat(
             [
-                F.relu(self.action_embed(act)),
-                F.relu(self.state_embed(torch.cat([next_obs, new_episode], -1))),
-                F.relu(self.reward_embed(rew)),
+                F.relu(self.action_embed(act, seed)),
+                F.relu(self.state_embed(torch.cat([next_obs, new_episode], -1), seed)),
+                F.relu(self.reward_embed(rew, seed)),
             ],
             -1,
         )
 
     def trial_inputs(self, trials: TrialBatch) -> Tensor:
-        """GRU inputs of whole trials [E, L, I], as ``observe`` built them step by step."""
+        """GRU inputs of whole trials [K, E, L, I], as ``observe`` built them step by step."""
         _, _, new_episode = previous_step(trials)  # transition t opens a new episode where step t does
         return self.inputs(trials.act, trials.next_obs, trials.rew.unsqueeze(-1), new_episode)
 
-    def step(self, x: Tensor, h: Tensor) -> Tensor:
-        return gru_step(self.gru, x, h)
-
-    def unroll(self, x: Tensor, tbptt_steps: int | None = None) -> Tensor:
-        """h_1..h_T [n, T, H] from h_0 = 0; the state is detached every ``tbptt_steps`` steps."""
-        if tbptt_steps is None or tbptt_steps >= x.shape[1]:
-            return self.gru(x)[0]
+    def unroll(self, x: Tensor, tbptt_steps: int | None = None, seed: int | None = None) -> Tensor:
+        """h_1..h_T [K, n, T, H] from h_0 = 0; the state is detached every ``tbptt_steps`` steps."""
+        if tbptt_steps is None or tbptt_steps >= x.shape[2]:
+            return self.gru.unroll(x, seed=seed)[0]
         outs, h = [], None
-        for start in range(0, x.shape[1], tbptt_steps):  # chunks of the unroll, not single steps
-            out, h = self.gru(x[:, start : start + tbptt_steps], None if h is None else h.detach())
+        for start in range(0, x.shape[2], tbptt_steps):  # chunks of the unroll, not single steps
+            out, h = self.gru.unroll(x[:, :, start : start + tbptt_steps], None if h is None else h.detach(), seed)
             outs.append(out)
-        return torch.cat(outs, 1)
+        return torch.cat(outs, 2)
 
     def posterior(self, h: Tensor) -> tuple[Tensor, Tensor]:
-        """(μ, log σ²) [*, Z] of the belief held in h [*, H]; h = 0 gives the learned prior q_0."""
+        """(μ, log σ²) [K, *, Z] of the belief held in h [K, *, H]; h = 0 gives the learned prior q_0."""
         return self.mu(h), self.logvar(h)
 
     def posteriors(self, trials: TrialBatch, tbptt_steps: int | None = None) -> tuple[Tensor, Tensor]:
-        """q_0 (prior), q_1, ..., q_L for whole trials: (μ, log σ²) [E, L + 1, Z]."""
+        """q_0 (prior), q_1, ..., q_L for whole trials: (μ, log σ²) [K, E, L + 1, Z]."""
         h = self.unroll(self.trial_inputs(trials), tbptt_steps)
-        h = torch.cat([torch.zeros_like(h[:, :1]), h], 1)
+        h = torch.cat([torch.zeros_like(h[:, :, :1]), h], 2)
         return self.posterior(h)
 
 
@@ -186,14 +185,15 @@ class RewardDecoder(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: VariBADConfig) -> None:
         super().__init__()
-        self.next_state_embed = nn.Linear(obs_dim, cfg.state_embed)
-        self.action_embed = nn.Linear(act_dim, cfg.action_embed)
-        self.state_embed = nn.Linear(obs_dim, cfg.state_embed)
+        self.next_state_embed = seed_linear(obs_dim, cfg.state_embed)
+        self.action_embed = seed_linear(act_dim, cfg.action_embed)
+        self.state_embed = seed_linear(obs_dim, cfg.state_embed)
         self.net = MLP(cfg.latent_dim + 2 * cfg.state_embed + cfg.action_embed, cfg.reward_decoder_hidden, 1)
 
     def forward(self, m: Tensor, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
+        """[K, *, ·] -> r̂ [K, *]."""
         x = [F.relu(self.next_state_embed(next_obs)), F.relu(self.action_embed(act)), F.relu(self.state_embed(obs))]
-        return self.net(torch.cat([m, *x], -1)[None])[0].squeeze(-1)  # [None]: one seed of the MLP's seed axis
+        return self.net(torch.cat([m, *x], -1)).squeeze(-1)
 
 
 class StateDecoder(nn.Module):
@@ -201,13 +201,13 @@ class StateDecoder(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: VariBADConfig) -> None:
         super().__init__()
-        self.state_embed = nn.Linear(obs_dim, cfg.state_embed)
-        self.action_embed = nn.Linear(act_dim, cfg.action_embed)
+        self.state_embed = seed_linear(obs_dim, cfg.state_embed)
+        self.action_embed = seed_linear(act_dim, cfg.action_embed)
         self.net = MLP(cfg.latent_dim + cfg.state_embed + cfg.action_embed, cfg.state_decoder_hidden, obs_dim)
 
     def forward(self, m: Tensor, obs: Tensor, act: Tensor) -> Tensor:
-        x = torch.cat([m, F.relu(self.state_embed(obs)), F.relu(self.action_embed(act))], -1)
-        return self.net(x[None])[0]  # [None]: one seed of the MLP's seed axis (on-policy methods train one seed)
+        """[K, *, ·] -> ŝ' [K, *, O]."""
+        return self.net(torch.cat([m, F.relu(self.state_embed(obs)), F.relu(self.action_embed(act))], -1))
 
 
 class BeliefPolicy(nn.Module):
@@ -215,14 +215,14 @@ class BeliefPolicy(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: VariBADConfig) -> None:
         super().__init__()
-        self.state_embed = tanh_mlp(obs_dim, (cfg.policy_embed,))
-        self.latent_embed = tanh_mlp(2 * cfg.latent_dim, (cfg.policy_embed,))
-        self.actor = tanh_mlp(2 * cfg.policy_embed, cfg.policy_hidden)
+        self.state_embed = TanhMLP(obs_dim, (cfg.policy_embed,))
+        self.latent_embed = TanhMLP(2 * cfg.latent_dim, (cfg.policy_embed,))
+        self.actor = TanhMLP(2 * cfg.policy_embed, cfg.policy_hidden)
         self.pi = DiagGaussianHead(cfg.policy_hidden[-1], act_dim, cfg.init_std)
-        self.critic = tanh_mlp(2 * cfg.policy_embed, cfg.policy_hidden, 1)
+        self.critic = TanhMLP(2 * cfg.policy_embed, cfg.policy_hidden, 1)
 
     def forward(self, obs: Tensor, latent: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """obs [*, O], latent [*, 2Z] -> (mean [*, A], log_std [*, A], value [*])."""
+        """obs [K, *, O], latent [K, *, 2Z] -> (mean [K, *, A], log_std [K, *, A], value [K, *])."""
         x = torch.cat([self.state_embed(obs), self.latent_embed(latent)], -1)
         mean, log_std = self.pi(self.actor(x))
         return mean, log_std, self.critic(x).squeeze(-1)
@@ -239,36 +239,38 @@ def gaussian_kl(mu_q: Tensor, logvar_q: Tensor, mu_p: Tensor, logvar_p: Tensor) 
 
 
 def kl_to_previous(mu: Tensor, logvar: Tensor) -> Tensor:
-    """KL(q_t ‖ q_{t−1}) for t = 0..T, with q_{−1} = N(0, I): [n, T + 1, Z] -> [n, T + 1]."""
-    prev_mu = F.pad(mu[:, :-1], (0, 0, 1, 0))
-    prev_logvar = F.pad(logvar[:, :-1], (0, 0, 1, 0))
+    """KL(q_t ‖ q_{t−1}) for t = 0..T, with q_{−1} = N(0, I): [..., T + 1, Z] -> [..., T + 1]."""
+    prev_mu = F.pad(mu[..., :-1, :], (0, 0, 1, 0))
+    prev_logvar = F.pad(logvar[..., :-1, :], (0, 0, 1, 0))
     return gaussian_kl(mu, logvar, prev_mu, prev_logvar)
 
 
-def subsample(valid: Tensor, k: int | None, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def subsample(valid: Tensor, k: int | None, generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
     """Up to ``k`` indices per row, uniformly without replacement among the valid entries.
 
-    ``valid`` [n, K] (1.0 / 0.0). Returns (index [n, k'] long, weight [n, k'] float) with
-    k' = min(k, K); weight is 0.0 on filler picks in rows with fewer than k valid entries.
-    ``k = None`` (or k ≥ K) takes every entry, weighted by ``valid``.
+    ``valid`` [S, n, J] (1.0 / 0.0), seed s drawing from ``generators[s]``. Returns (index [S, n, k'] long,
+    weight [S, n, k'] float) with k' = min(k, J); weight is 0.0 on filler picks in rows with fewer than k
+    valid entries. ``k = None`` (or k ≥ J) takes every entry, weighted by ``valid``.
     """
-    n, size = valid.shape
+    size = valid.shape[-1]
     if k is None or k >= size:
-        return torch.arange(size, device=valid.device).expand(n, size), valid
+        return torch.arange(size, device=valid.device).expand(valid.shape), valid
     # valid entries outrank all others
-    scores = torch.rand(valid.shape, generator=generator, device=valid.device) + 2.0 * valid
-    index = scores.topk(k, dim=1).indices
-    return index, valid.gather(1, index)
+    scores = seeds.rand(valid.shape[1:], generators, valid.device) + 2.0 * valid
+    index = scores.topk(k, dim=-1).indices
+    return index, valid.gather(-1, index)
 
 
 def take(x: Tensor, index: Tensor) -> Tensor:
-    """Rows ``index`` [n, k] of each sequence in ``x`` [n, K, *] -> [n, k, *]."""
-    return x[torch.arange(x.shape[0], device=x.device).unsqueeze(1), index]
+    """Steps ``index`` [S, n, k] of each sequence in ``x`` [S, n, J, *] -> [S, n, k, *]."""
+    s, n = x.shape[:2]
+    seed = torch.arange(s, device=x.device)[:, None, None]
+    return x[seed, torch.arange(n, device=x.device)[None, :, None], index]
 
 
 @dataclass(frozen=True)
 class ELBOTerms:
-    """The negative ELBO of a batch of trials, by term; each a mean over trials of sums over (t, j)."""
+    """The negative ELBO of a batch of trials per seed [K], by term; each a mean over trials of sums over (t, j)."""
 
     reward: Tensor  # Σ_t Σ_j (r̂(s_j, a_j, s'_j, m_t) − r_j)², m_t ~ q_t
     state: Tensor  # Σ_t Σ_j mean_dims (ŝ'(s_j, a_j, m_t) − s'_j)²
@@ -282,8 +284,9 @@ class ELBOTerms:
 
 
 class TrialBuffer:
-    """The VAE buffer: the most recent ``capacity`` trials (FIFO) as device tensors [rows, L, *], L the
-    longest trial added so far (zero after each trial's end), with their lengths [rows] (long).
+    """One seed's VAE buffer: the most recent ``capacity`` trials (FIFO) as device tensors [rows, L, *], L the
+    longest trial added so far (zero after each trial's end), with their lengths [rows] (long). Trials go in
+    and come out as one seed's `TrialBatch` ([1, n, L, *]).
 
     Rows are allocated as trials arrive (doubling, up to ``capacity``). Trials go in as ring slices and
     batches come out by indexing with a device permutation: adding and sampling read nothing back to
@@ -300,7 +303,8 @@ class TrialBuffer:
         self.lengths = torch.zeros(0, dtype=torch.long, device=self.device)
         self.size = 0  # trials held
         self.next = 0  # slot the next trial overwrites once full
-        self.frames_added = 0
+        self.frames_added = torch.zeros((), dtype=torch.long, device=self.device)
+        """Real steps added so far, on the device (adding reads nothing back)."""
 
     def __len__(self) -> int:
         return self.size
@@ -312,7 +316,7 @@ class TrialBuffer:
 
     def _reserve(self, rows: int, like: TrialBatch) -> None:
         """Room for ``rows`` trials as long as those of ``like``, keeping what is stored."""
-        have_rows, have_length, length = self.lengths.shape[0], self.max_length, like.mask.shape[1]
+        have_rows, have_length, length = self.lengths.shape[0], self.max_length, like.mask.shape[-1]
         if rows <= have_rows and length <= have_length:
             return
         new_rows = have_rows if rows <= have_rows else min(self.capacity, max(rows, 2 * have_rows))
@@ -320,7 +324,7 @@ class TrialBuffer:
         storage = {}
         for f in self.FIELDS:
             x = getattr(like, f)
-            storage[f] = torch.zeros(new_rows, new_length, *x.shape[2:], dtype=x.dtype, device=self.device)
+            storage[f] = torch.zeros(new_rows, new_length, *x.shape[3:], dtype=x.dtype, device=self.device)
             if f in self.storage:
                 storage[f][:have_rows, :have_length] = self.storage[f]
         self.storage = storage
@@ -328,20 +332,20 @@ class TrialBuffer:
         lengths[:have_rows] = self.lengths
         self.lengths = lengths
 
-    def add(self, batch: TrialBatch, num_frames: int) -> None:
-        """The trials of ``batch``, with ``num_frames`` real steps in all (the caller knows it: `real_rows`)."""
+    def add(self, batch: TrialBatch) -> None:
+        """The trials of one seed's ``batch`` [1, E, L]."""
         e = batch.num_trials
         keep = min(e, self.capacity)  # trials the batch itself pushes out never enter
         self._reserve(min(self.capacity, self.size + keep), batch)
         first, start = e - keep, (self.next + e - keep) % self.capacity
-        mask = batch.mask[first:]
+        mask = batch.mask[0, first:]
         for f in self.FIELDS:
-            x = getattr(batch, f)[first:]
+            x = getattr(batch, f)[0, first:]
             self._put(self.storage[f], start, x * (mask if x.dim() == 2 else mask.unsqueeze(-1)))  # zero padding
         self._put(self.lengths, start, mask.sum(1).long())
         self.size = min(self.capacity, self.size + e)
         self.next = (self.next + e) % self.capacity
-        self.frames_added += num_frames
+        self.frames_added = self.frames_added + batch.mask.sum().long()
 
     def _put(self, dest: Tensor, start: int, x: Tensor) -> None:
         """Rows ``start``, ``start + 1``, … (mod capacity) of ``dest`` := ``x`` (zero after its length):
@@ -358,52 +362,88 @@ class TrialBuffer:
                 rows[:, part.shape[1] :] = 0.0
 
     def sample(self, num_trials: int, generator: torch.Generator) -> TrialBatch:
-        """``num_trials`` distinct trials (all of them if fewer are stored), padded to ``max_length``."""
+        """``num_trials`` distinct trials (all of them if fewer are stored), padded to ``max_length``: [1, n, L]."""
         picks = torch.randperm(self.size, generator=generator, device=self.device)[:num_trials]
-        fields = {f: self.storage[f][picks] for f in self.FIELDS}
+        fields = {f: self.storage[f][picks][None] for f in self.FIELDS}
         steps = torch.arange(self.max_length, device=self.device)
-        return TrialBatch(**fields, mask=(steps < self.lengths[picks].unsqueeze(1)).float())
+        return TrialBatch(**fields, mask=(steps < self.lengths[picks].unsqueeze(1)).float()[None])
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "storage": {f: t[: self.size] for f, t in self.storage.items()},
             "lengths": self.lengths[: self.size],
             "next": self.next,
-            "frames_added": self.frames_added,
+            "frames_added": self.frames_added.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Accepts CPU tensors (checkpoints load onto the CPU), and the format of before #10 (a list of trials)."""
-        if "trials" in state:  # one dict of [n_i, *] tensors per trial
-            trials = state["trials"]
-            longest = max((t["obs"].shape[0] for t in trials), default=0)
-
-            def pad(x: Tensor) -> Tensor:
-                return F.pad(x, (0, 0) * (x.dim() - 1) + (0, longest - x.shape[0]))
-
-            storage = {f: torch.stack([pad(t[f]) for t in trials]) for f in self.FIELDS} if trials else {}
-            lengths = torch.as_tensor([t["obs"].shape[0] for t in trials], dtype=torch.long)
-        else:
-            storage, lengths = state["storage"], state["lengths"]
-        self.storage = {f: t.to(self.device, copy=True) for f, t in storage.items()}
-        self.lengths = lengths.to(self.device, copy=True)
+        """Accepts CPU tensors (checkpoints load onto the CPU)."""
+        self.storage = {f: t.to(self.device, copy=True) for f, t in state["storage"].items()}
+        self.lengths = state["lengths"].to(self.device, copy=True)
         self.size = self.lengths.shape[0]
-        self.next, self.frames_added = int(state["next"]), int(state["frames_added"])
+        self.next = int(state["next"])
+        self.frames_added = torch.as_tensor(state["frames_added"], dtype=torch.long).to(self.device, copy=True)
+
+
+def stack_buffer_states(buffers: Sequence[TrialBuffer]) -> dict[str, Any]:
+    """The seeds' buffer states with a leading seed axis (what `metacard.core.seeds.split_state` slices):
+    storage zero-padded to the longest seed's L, each seed's own L kept in ``max_length`` [K]."""
+    states = [b.state_dict() for b in buffers]
+    longest = max(b.max_length for b in buffers)
+
+    def pad(x: Tensor) -> Tensor:  # [n, L_k, *] -> [n, longest, *]
+        return F.pad(x, (0, 0) * (x.dim() - 2) + (0, longest - x.shape[1]))
+
+    fields = states[0]["storage"].keys()
+    return {
+        "storage": {f: torch.stack([pad(st["storage"][f]) for st in states]) for f in fields},
+        "lengths": torch.stack([st["lengths"] for st in states]),
+        "max_length": torch.as_tensor([b.max_length for b in buffers]),
+        "frames_added": torch.stack([st["frames_added"] for st in states]),
+        "next": states[0]["next"],  # every seed adds as many trials per iteration
+    }
+
+
+def load_buffer_states(buffers: Sequence[TrialBuffer], state: dict[str, Any]) -> None:
+    """The inverse of `stack_buffer_states`: seed k's buffer is exactly the one it checkpointed."""
+    for k, b in enumerate(buffers):
+        length = int(state["max_length"][k])
+        b.load_state_dict(
+            {
+                "storage": {f: t[k, :, :length] for f, t in state["storage"].items()},
+                "lengths": state["lengths"][k],
+                "next": state["next"],
+                "frames_added": state["frames_added"][k],
+            }
+        )
+
+
+def stack_trials(batches: Sequence[TrialBatch]) -> TrialBatch:
+    """The seeds' batches [1, n, L_k, *] as one [K, n, L, *], zero-padded to the longest L (mask 0 there)."""
+    longest = max(b.mask.shape[-1] for b in batches)
+
+    def pad(x: Tensor) -> Tensor:
+        return F.pad(x, (0, 0) * (x.dim() - 3) + (0, longest - x.shape[2]))
+
+    return TrialBatch(*(torch.cat([pad(getattr(b, f)) for b in batches]) for f in TrialBatch.__dataclass_fields__))
 
 
 class VariBADAgent:
     """Implements `metacard.core.protocols.OnPolicyAgent`; the belief is the encoder's posterior mean.
 
-    Everything lives on ``device``, the training generator's (docs/device.md): the networks are
-    initialised on the CPU (the same weights on every device) and moved there; so is the VAE buffer."""
+    With K seeds (`merge_seeds`, docs/seeds.md) the slots are seed-major and every network, normaliser,
+    VAE buffer (one `TrialBuffer` per seed) and stream is each seed's own. Everything lives on
+    ``device``, the training generators' (docs/device.md): the networks are initialised on the CPU (the
+    same weights on every device) and moved there; so are the VAE buffers."""
 
     def __init__(self, cfg: VariBADConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg = cfg
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.latent_dim = cfg.latent_dim
         self.data_spec = NO_REPLAY
-        self.generator = generator
-        """Training stream (minibatches, VAE batches, ELBO subsamples and samples); acting uses ``reset``'s."""
+        self.generators = [generator]
+        """Training streams, one per seed (minibatches, VAE batches, ELBO subsamples and samples); acting
+        uses ``reset``'s."""
         self.device = generator.device
         self.encoder = RecurrentEncoder(obs_dim, act_dim, cfg)
         self.reward_decoder = RewardDecoder(obs_dim, act_dim, cfg) if cfg.decode_reward else None
@@ -411,16 +451,37 @@ class VariBADAgent:
         self.policy = BeliefPolicy(obs_dim, act_dim, cfg)
         for net in self._nets().values():  # initialised on the CPU above: the same weights on every device
             net.to(self.device)
-        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps)
-        self.vae_optimizer = torch.optim.Adam([*self.encoder.parameters(), *self._decoder_params()], lr=cfg.lr_vae)
+        self.build_optimizers()
         self.obs_rms = RunningMeanStd(obs_dim, self.device)
         self.latent_rms = RunningMeanStd(2 * cfg.latent_dim, self.device)
         self.ret_rms = RunningMeanStd(1, self.device)
-        self.buffer = TrialBuffer(cfg.vae_buffer_trials, self.device)
+        self.buffers = [TrialBuffer(cfg.vae_buffer_trials, self.device)]
         self.recorder = RawActionRecorder()
         self.num_ppo_updates = 0
         """PPO updates done (the learning-rate annealing's k; pre-collection iterations do not count)."""
+        self._precollected = False
         self.reset(1, torch.Generator(self.device).manual_seed(0))
+
+    @property
+    def num_seeds(self) -> int:
+        return len(self.generators)
+
+    def build_optimizers(self) -> None:
+        cfg = self.cfg
+        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.adam_eps)
+        self.vae_optimizer = torch.optim.Adam([*self.encoder.parameters(), *self._decoder_params()], lr=cfg.lr_vae)
+
+    def merge_seeds(self, others: list[VariBADAgent]) -> VariBADAgent:
+        """This agent and ``others`` (each one seed, built alike, untrained) as one agent of K seeds."""
+        for name, net in self._nets().items():
+            merge_modules([net, *(o._nets()[name] for o in others)])
+        for name in ("obs_rms", "latent_rms", "ret_rms"):
+            getattr(self, name).merge([getattr(o, name) for o in others])
+        self.buffers = [b for a in (self, *others) for b in a.buffers]
+        self.generators = [g for a in (self, *others) for g in a.generators]
+        self.build_optimizers()
+        self.reset(self.num_seeds, self.generators)
+        return self
 
     def _decoder_params(self) -> list[nn.Parameter]:
         return [p for d in (self.reward_decoder, self.state_decoder) if d is not None for p in d.parameters()]
@@ -434,29 +495,30 @@ class VariBADAgent:
         return nets
 
     def policy_inputs(self, obs: Tensor, mu: Tensor, logvar: Tensor) -> tuple[Tensor, Tensor]:
-        """Normalised state [*, O] and belief [*, 2Z] as the policy sees them."""
+        """Normalised state [K, *, O] and belief [K, *, 2Z] as the policy sees them."""
         latent = torch.cat([mu, logvar], -1)
         obs = self.obs_rms.normalize(obs) if self.cfg.normalize_obs else obs
         latent = self.latent_rms.normalize(latent) if self.cfg.normalize_latent else latent
         return obs, latent
 
     # ---- acting -------------------------------------------------------------------------------
-    def reset(self, num_envs: int, generator: torch.Generator) -> None:
+    def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
         """New tasks: the encoder state is zeroed, so every slot's belief is the learned prior q_0."""
-        self._act_rng = generator
-        self.h = torch.zeros(num_envs, self.cfg.encoder_hidden, device=self.device)
+        self._act_rngs = acting_generators(generator, num_envs, self.num_seeds)
+        k, e = self.num_seeds, num_envs // self.num_seeds
+        self.h = torch.zeros(k, e, self.cfg.encoder_hidden, device=self.device)
         with torch.no_grad():
             self.mu, self.logvar = self.encoder.posterior(self.h)
-        self.new_episode = torch.zeros(num_envs, 1, device=self.device)
+        self.new_episode = torch.zeros(k, e, 1, device=self.device)
         self._pending: np.ndarray | None = None
         self.recorder.reset(num_envs)
 
     def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
-        # one seed per agent: every slot draws while any is active, whatever ``active`` says
         with torch.no_grad():
-            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).view(*self.h.shape[:2], -1)
             mean, log_std, _ = self.policy(*self.policy_inputs(o, self.mu, self.logvar))
-            self._pending, act = host_actions(sample_action(mean, log_std, deterministic, self._act_rng))
+            rngs = drawing_generators(self._act_rngs, active)
+            self._pending, act = host_actions(sample_action(mean, log_std, deterministic, rngs))
         return act
 
     def observe(
@@ -465,71 +527,83 @@ class VariBADAgent:
         """The belief update: one encoder step on (a_t, s_{t+1}, r_t) for the slots that stepped."""
         if self._pending is None:
             raise RuntimeError("observe() without a preceding act()")
-        act_t, next_obs_t, rew_t, on = step_to_device(self.device, act, next_obs, rew, active)  # one copy
-        on = on > 0.5  # [E, 1]; torch.where, not boolean indexing, which would sync on CUDA
+        act_t, next_obs_t, rew_t, on = step_to_device(self.device, self.num_seeds, act, next_obs, rew, active)
+        on = on > 0.5  # [K, E, 1]; torch.where, not boolean indexing, which would sync on CUDA
         with torch.no_grad():
             x = self.encoder.inputs(act_t, next_obs_t, rew_t, self.new_episode)
-            self.h = torch.where(on, self.encoder.step(x, self.h), self.h)
+            self.h = torch.where(on, self.encoder.gru.step(x, self.h), self.h)
             self.mu, self.logvar = self.encoder.posterior(self.h)
         self.new_episode = self.new_episode.masked_fill(on, 0.0)
         self.recorder.record(self._pending, active)
         self._pending = None
 
+    def _slots(self, slots: np.ndarray) -> Tensor:
+        return torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
+
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         """The trial goes on: the belief is kept whatever ``infer`` says; the next transition carries d = 1."""
-        self.new_episode[torch.as_tensor(np.asarray(slots, np.int64), device=self.device)] = 1.0
+        self.new_episode.view(-1, 1)[self._slots(slots)] = 1.0
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
-        """Replace the belief of ``slots`` by the posterior after encoding ``context`` [n, N, *] from the prior."""
-        idx = torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
+        """Replace the belief of ``slots`` by the posterior after encoding ``context`` [n, N, *] from the prior,
+        each slot with its seed's encoder."""
+        e = self.h.shape[1]
+        seed_of = np.asarray(slots) // e
+        for k in (int(k) for k in np.unique(seed_of)):
+            mine = torch.as_tensor(np.flatnonzero(seed_of == k), device=self.device)
+            act, next_obs, rew = (x[mine][None] for x in (context.act, context.next_obs, context.rew))
+            with torch.no_grad():
+                x = self.encoder.inputs(act, next_obs, rew, torch.zeros_like(rew), k)
+                self.h[k, self._slots(np.asarray(slots)[seed_of == k] % e)] = self.encoder.unroll(x, seed=k)[0, :, -1]
+            self.new_episode.view(-1, 1)[self._slots(np.asarray(slots)[seed_of == k])] = 1.0
         with torch.no_grad():
-            x = self.encoder.inputs(context.act, context.next_obs, context.rew, torch.zeros_like(context.rew))
-            self.h[idx] = self.encoder.unroll(x)[:, -1]
             self.mu, self.logvar = self.encoder.posterior(self.h)
-        self.new_episode[idx] = 1.0
 
     def belief_mean(self) -> np.ndarray:
-        return self.mu.cpu().numpy().copy()
+        return self.mu.flatten(0, 1).cpu().numpy().copy()
 
     def raw_actions(self) -> list[np.ndarray]:
         return self.recorder.per_slot()
 
     # ---- the VAE ------------------------------------------------------------------------------
     def vae_losses(self, trials: TrialBatch) -> ELBOTerms:
-        """The ELBO terms of ``trials`` (raw rewards), differentiable in the encoder and decoders."""
+        """The ELBO terms of ``trials`` [K, n, L] (raw rewards) per seed, differentiable in the encoder and
+        decoders."""
         cfg = self.cfg
-        mu, logvar = self.encoder.posteriors(trials, cfg.tbptt_steps)  # [n, T + 1, Z]
-        n = mu.shape[0]
-        elbo_index, elbo_weight = subsample(F.pad(trials.mask, (1, 0), value=1.0), cfg.subsample_elbos, self.generator)
-        dec_index, dec_weight = subsample(trials.mask, cfg.subsample_decodes, self.generator)
-        mu_t, logvar_t = take(mu, elbo_index), take(logvar, elbo_index)  # [n, Ke, Z]
-        m = mu_t + (0.5 * logvar_t).exp() * torch.randn(mu_t.shape, generator=self.generator, device=mu_t.device)
-        ke, kd = elbo_index.shape[1], dec_index.shape[1]
+        mu, logvar = self.encoder.posteriors(trials, cfg.tbptt_steps)  # [K, n, T + 1, Z]
+        k, n = mu.shape[:2]
+        elbo_index, elbo_weight = subsample(F.pad(trials.mask, (1, 0), value=1.0), cfg.subsample_elbos, self.generators)
+        dec_index, dec_weight = subsample(trials.mask, cfg.subsample_decodes, self.generators)
+        mu_t, logvar_t = take(mu, elbo_index), take(logvar, elbo_index)  # [K, n, Ke, Z]
+        m = mu_t + (0.5 * logvar_t).exp() * seeds.randn(mu_t.shape[1:], self.generators, mu_t.dtype, mu_t.device)
+        ke, kd = elbo_index.shape[-1], dec_index.shape[-1]
 
-        def grid(x: Tensor) -> Tensor:  # [n, Kd, *] -> [n, Ke, Kd, *]: every m_t decodes every target
-            return x.unsqueeze(1).expand(n, ke, *x.shape[1:])
+        def grid(x: Tensor) -> Tensor:  # [K, n, Kd, *] -> [K, n, Ke, Kd, *]: every m_t decodes every target
+            return x.unsqueeze(2).expand(k, n, ke, *x.shape[2:])
 
         obs, act, next_obs = (grid(take(x, dec_index)) for x in (trials.obs, trials.act, trials.next_obs))
-        m_grid = m.unsqueeze(2).expand(n, ke, kd, m.shape[-1])
-        weight = elbo_weight.unsqueeze(2) * dec_weight.unsqueeze(1)  # [n, Ke, Kd]
-        reward = state = mu.new_zeros(())
+        m_grid = m.unsqueeze(3).expand(k, n, ke, kd, m.shape[-1])
+        weight = elbo_weight.unsqueeze(3) * dec_weight.unsqueeze(2)  # [K, n, Ke, Kd]
+        reward = state = mu.new_zeros(k)
         if self.reward_decoder is not None:
             err = (self.reward_decoder(m_grid, obs, act, next_obs) - grid(take(trials.rew, dec_index))).pow(2)
-            reward = (weight * err).sum((1, 2)).mean()
+            reward = (weight * err).sum((2, 3)).mean(1)
         if self.state_decoder is not None:
             err = (self.state_decoder(m_grid, obs, act) - next_obs).pow(2).mean(-1)
-            state = (weight * err).sum((1, 2)).mean()
-        kl_per_trial = (take(kl_to_previous(mu, logvar), elbo_index) * elbo_weight).sum(1)  # [n]
-        kl = kl_per_trial.sum() if cfg.kl_reduction == "sum" else kl_per_trial.mean()
+            state = (weight * err).sum((2, 3)).mean(1)
+        kl_per_trial = (take(kl_to_previous(mu, logvar), elbo_index) * elbo_weight).sum(-1)  # [K, n]
+        kl = kl_per_trial.sum(-1) if cfg.kl_reduction == "sum" else kl_per_trial.mean(-1)
         return ELBOTerms(reward, state, kl)
 
     def vae_step(self) -> dict[str, Tensor]:
-        terms = self.vae_losses(self.buffer.sample(self.cfg.vae_batch_trials, self.generator))
+        n = self.cfg.vae_batch_trials
+        batch = stack_trials([b.sample(n, g) for b, g in zip(self.buffers, self.generators, strict=True)])
+        terms = self.vae_losses(batch)
         params = [*self.encoder.parameters(), *self._decoder_params()]
         self.vae_optimizer.zero_grad()
-        terms.total(self.cfg).backward(inputs=params)
-        enc = nn.utils.clip_grad_norm_(list(self.encoder.parameters()), self.cfg.vae_max_grad_norm)
-        dec = nn.utils.clip_grad_norm_(self._decoder_params(), self.cfg.vae_max_grad_norm)
+        terms.total(self.cfg).sum().backward(inputs=params)  # the seeds' sum: each gets its own gradient
+        enc = clip_grad_norms(list(self.encoder.parameters()), self.cfg.vae_max_grad_norm)
+        dec = clip_grad_norms(self._decoder_params(), self.cfg.vae_max_grad_norm)
         self.vae_optimizer.step()
         return {
             "vae/loss_reward": terms.reward.detach(),
@@ -541,24 +615,29 @@ class VariBADAgent:
 
     # ---- PPO ----------------------------------------------------------------------------------
     def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, Tensor | float]:
-        """PPO then VAE steps on ``trials`` (on ``device``); 0-dim tensor statistics (the buffer size, the
-        learning rate: floats), nothing read back to the host."""
-        rows = real_rows(trials.mask)  # the real steps, found once (their count is data-dependent)
-        self.buffer.add(trials, rows.numel())
-        stats: dict[str, Tensor | float] = {"vae/buffer_trials": float(len(self.buffer))}
-        if self.buffer.frames_added < self.cfg.precollect_frames:
+        """PPO then VAE steps on ``trials`` [K, E, L] (on ``device``), each seed on its own; [K] tensor
+        statistics (the buffer size, the learning rate: floats), nothing read back to the host once
+        pre-collection is over."""
+        for k, buffer in enumerate(self.buffers):
+            buffer.add(trials.seed(k))
+        stats: dict[str, Tensor | float] = {"vae/buffer_trials": float(len(self.buffers[0]))}
+        if not self.precollected():
             return stats
         with torch.no_grad():  # the belief is an input: no policy gradient reaches the encoder
             mu, logvar = self.encoder.posteriors(trials)
-            mu, logvar = mu[:, :-1], logvar[:, :-1]  # q_t is what the policy saw at step t
+            mu, logvar = mu[:, :, :-1], logvar[:, :, :-1]  # q_t is what the policy saw at step t
             obs, latent = self.policy_inputs(trials.obs, mu, logvar)
             mean, log_std, old_values = self.policy(obs, latent)
             old_log_prob = gaussian_log_prob(trials.raw_act, mean, log_std)
-        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo, rows)
+        data = prepare_trials(trials.rew, old_values, old_log_prob, trials.mask, self.ret_rms, self.cfg.ppo)
 
         def evaluate(index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            mean, log_std, values = self.policy(obs[index], latent[index])
-            return gaussian_log_prob(trials.raw_act[index], mean, log_std), gaussian_entropy(log_std), values
+            mean, log_std, values = self.policy(take_trials(obs, index), take_trials(latent, index))
+            return (
+                gaussian_log_prob(take_trials(trials.raw_act, index), mean, log_std),
+                gaussian_entropy(log_std),
+                values,
+            )
 
         lr = learning_rate(self.cfg.ppo, self.num_ppo_updates)
         set_learning_rate(self.policy_optimizer, lr)  # the policy's only, as variBAD's lr_scheduler_policy
@@ -573,7 +652,7 @@ class VariBADAgent:
                 self.cfg.ppo,
                 num_epochs,
                 num_minibatches,
-                self.generator,
+                self.generators,
             )
         )
         vae = [self.vae_step() for _ in range(self.cfg.num_vae_updates)]
@@ -583,12 +662,21 @@ class VariBADAgent:
                 total = total + v[key].double()
             stats[key] = total / len(vae)
         if self.cfg.normalize_obs:  # statistics move after the update: collection and PPO saw the same ones
-            self.obs_rms.update(trials.obs.flatten(0, 1)[rows])
+            self.obs_rms.update(trials.obs, trials.mask)
         if self.cfg.normalize_latent:
-            self.latent_rms.update(torch.cat([mu, logvar], -1).flatten(0, 1)[rows])
-        stats["policy_std"] = self.policy.pi.log_std.detach().exp().mean()
-        stats["belief_logvar_mean"] = logvar.flatten(0, 1)[rows].mean()
+            self.latent_rms.update(torch.cat([mu, logvar], -1), trials.mask)
+        stats["policy_std"] = self.policy.pi.log_std.detach().exp().mean(-1)
+        stats["belief_logvar_mean"] = masked_mean(logvar.mean(-1), trials.mask)
         return stats
+
+    def precollected(self) -> bool:
+        """Whether every seed's VAE buffer holds ``precollect_frames`` steps. Seeds step together, so PPO
+        starts when the last seed gets there (the same iteration unless episodes end early). Read from the
+        device until it is true, then remembered (a resumed agent reads once more)."""
+        if not self._precollected:
+            need = self.cfg.precollect_frames
+            self._precollected = need == 0 or int(torch.stack([b.frames_added for b in self.buffers]).min()) >= need
+        return self._precollected
 
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         raise TypeError(
@@ -605,8 +693,8 @@ class VariBADAgent:
                 "latent": self.latent_rms.state_dict(),
                 "ret": self.ret_rms.state_dict(),
             },
-            "buffer": self.buffer.state_dict(),
-            "generator": self.generator.get_state(),
+            "buffer": stack_buffer_states(self.buffers),
+            "generators": [g.get_state() for g in self.generators],
             "num_ppo_updates": self.num_ppo_updates,
         }
 
@@ -619,8 +707,9 @@ class VariBADAgent:
         self.obs_rms.load_state_dict(state["normalizers"]["obs"])
         self.latent_rms.load_state_dict(state["normalizers"]["latent"])
         self.ret_rms.load_state_dict(state["normalizers"]["ret"])
-        self.buffer.load_state_dict(state["buffer"])
-        restore_generator(self.generator, state["generator"])
+        load_buffer_states(self.buffers, state["buffer"])
+        self._precollected = False
+        restore_generators(self.generators, state["generators"])
         self.num_ppo_updates = int(state.get("num_ppo_updates", 0))
 
 

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-FORMAT = 3
+FORMAT = 4
 """1: pickled numpy arrays, no config hash (before #16); 2: weights-only, meta with config hash; 3: the agent's
 networks, optimiser moments and training generators carry the seed axis (issue #11), one seed per file."""
 FILE_NAME = "checkpoint.pt"

@@ -167,7 +167,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="SEED",
         help="train these seeds together in one process as one batched agent, each its own MLflow run,"
-        " config hash and checkpoint (SAC-family methods, docs/seeds.md) (default: none, --seed alone)",
+        " config hash and checkpoint (every method, docs/seeds.md) (default: none, --seed alone)",
     )
     r.add_argument("--budget", default="smoke", help=texts["budget"])
     r.add_argument("--variant", default="default", help=f"a variant of the method ({texts['variant']})")
@@ -287,8 +287,7 @@ def _add_tune_parser(sub: Any, texts: dict[str, str]) -> None:
         "--trial-seeds",
         action="store_true",
         help="train the --seeds of one trial and task together in one process as one batched agent instead of"
-        " one after another; same objective, not part of the study's identity (SAC-family methods,"
-        " docs/tuning.md) (default: off)",
+        " one after another; same objective, not part of the study's identity (docs/tuning.md) (default: off)",
     )
     _add_progress(t, "a progress bar per run")
 
@@ -342,7 +341,6 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "study":
         return _study(args)
     from harness.config import resolve
-    from harness.registry import get_method
     from harness.run import RunOptions, run_seeds
 
     overrides: dict[str, Any] = {}
@@ -356,8 +354,6 @@ def _dispatch(args: argparse.Namespace) -> int:
         resolve(args.method, args.env, seed, args.budget, args.variant, overrides, args.threads, args.precision)
         for seed in seeds
     ]
-    if len(cfgs) > 1 and not get_method(args.method).trains_seeds_together:
-        raise ValueError(f"--seeds trains SAC-family methods only; run {args.method} once per --seed")
     if args.print_config or args.dry_run:
         for cfg in cfgs:
             print(config_document(cfg) if args.print_config else _dry_run(cfg))
@@ -519,7 +515,7 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
         "--batch-seeds",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="train the seeds of each SAC-family cell together in one worker as one batched agent, each its"
+        help="train the seeds of each cell together in one worker as one batched agent, each its"
         " own MLflow run and checkpoint (as harness run --seeds) (default: on when --device is a CUDA device)",
     )
     _add_progress(s, "a line per finished cell and per t-SNE run")

@@ -335,18 +335,13 @@ def _run_cells(job: tuple[list[Any], RunOptions]) -> list[RunOutcome] | str:
 
 
 def seed_groups(cells: Sequence[Cell], indices: Sequence[int], batch_seeds: bool) -> list[list[int]]:
-    """``indices`` as the jobs that run them: with ``batch_seeds``, the cells of a SAC-family method whose
-    configs differ only in the seed form one group (issue #11; on-policy methods train one seed per
-    process); every other cell is a group of its own. Groups in the order of their first cell, each in seed
-    order: `harness.run.run_seeds` takes the locks in that order, so two grids waiting for each other's
-    seeds (``wait_for_lock``) never hold one lock each."""
-    from harness.registry import get_method
-
+    """``indices`` as the jobs that run them: with ``batch_seeds``, the cells whose configs differ only in
+    the seed form one group (issue #11); without, every cell is a group of its own. Groups in the order of
+    their first cell, each in seed order: `harness.run.run_seeds` takes the locks in that order, so two
+    grids waiting for each other's seeds (``wait_for_lock``) never hold one lock each."""
     groups: dict[Any, list[int]] = {}
     for i in indices:
-        cfg = cells[i].config
-        batchable = batch_seeds and get_method(cfg.method).trains_seeds_together
-        groups.setdefault(cfg.cell_key if batchable else i, []).append(i)
+        groups.setdefault(cells[i].config.cell_key if batch_seeds else i, []).append(i)
     return [sorted(group, key=lambda i: cells[i].seed) for group in groups.values()]
 
 
@@ -368,7 +363,7 @@ def run_grid(
     """Run (or reuse, or resume) every cell; results in the order of ``cells``.
 
     ``opts`` applies to every cell; its tracking URI and checkpoint folder are made absolute first.
-    With ``batch_seeds`` the cells to run that differ only in the seed (SAC-family methods) are one
+    With ``batch_seeds`` the cells to run that differ only in the seed are one
     job, trained together as one batched agent (`harness.run.run_seeds`; each seed still its own MLflow
     run, checkpoint and lock); a failing job fails each of its cells with its error, and its cells'
     ``wall_s`` is the job's. A cell is claimed by the run lock of whichever worker starts it (which also

@@ -18,7 +18,8 @@ import torch
 from harness.collect import rollout
 from harness.config import RunConfig
 from harness.diagnostics import ReplayReturn, log_pi_above_uniform
-from harness.protocol import EvalResult, eval_metrics, eval_tasks, evaluate_seed_splits
+from harness.lockstep import Lockstep
+from harness.protocol import eval_metrics
 from harness.schedule import IterationLog
 from harness.suites.base import TaskSuite
 from harness.vec_env import VecMetaEnv
@@ -26,7 +27,6 @@ from metacard.core.buffers import MultiTaskReplay
 from metacard.core.device import add_stats, autocast, fetch_seed_means, restore_generator
 from metacard.core.protocols import MetaAgent
 from metacard.core.seeding import numpy_stream, torch_stream
-from metacard.core.seeds import merge_states, split_state
 from metacard.core.types import TrainBatch, TransitionBatch
 
 NUMPY_STREAMS = ("collect", "tasks", "eval")
@@ -81,7 +81,7 @@ class SeedRun:
             restore_generator(self.generators[n], s)
 
 
-class OffPolicyTrainer:
+class OffPolicyTrainer(Lockstep):
     """Owns the environments, the iteration count and, per seed (`SeedRun`), the buffers, random streams
     and counters of K seeds trained together by one agent (issue #11; K = 1 is an ordinary run).
 
@@ -99,7 +99,7 @@ class OffPolicyTrainer:
         probe = suites[0].make_env()
         obs_dim, act_dim = probe.obs_dim, probe.act_dim
         n_train = len(suites[0].train_tasks)
-        n_eval = max(self._eval_tasks(suites[0], "train"), self._eval_tasks(suites[0], "test"), key=len)
+        n_eval = max(self.eval_tasks(suites[0], "train"), self.eval_tasks(suites[0], "test"), key=len)
         self.slots = max(sch.num_tasks_sample, min(n_train, 10), len(n_eval))
         """Env slots per seed; the vector env holds K groups of them, seed-major."""
         envs = [
@@ -109,13 +109,6 @@ class OffPolicyTrainer:
         self.device = agent.device
         self.seeds = [SeedRun.create(cfg, suite, obs_dim, act_dim, self.device) for cfg, suite in zip(cfgs, suites)]
         self.iteration = 0  # completed iterations
-
-    @property
-    def num_seeds(self) -> int:
-        return len(self.seeds)
-
-    def _eval_tasks(self, suite: TaskSuite, split: str) -> list:
-        return eval_tasks(suite.train_tasks, suite.test_tasks, self.cfg.protocol, split)
 
     # ---- collection -------------------------------------------------------------------------
     def _collect(self, task_ids: list[np.ndarray], num_steps: int, posterior: bool, to_encoder: bool) -> None:
@@ -200,17 +193,6 @@ class OffPolicyTrainer:
                 add_stats(sums, self.agent.update(self.sample_batch()))
         return fetch_seed_means(sums, n, self.num_seeds, prefix="train/")
 
-    # ---- evaluation -------------------------------------------------------------------------
-    def evaluate(self) -> list[dict[str, EvalResult]]:
-        return evaluate_seed_splits(
-            self.agent,
-            self.vec,
-            [s.suite for s in self.seeds],
-            self.cfg.protocol,
-            [s.rngs["eval"] for s in self.seeds],
-            [s.generators["eval_act"] for s in self.seeds],
-        )
-
     def run_iteration(self, clock: Callable[[], float]) -> list[IterationLog]:
         """One iteration of every seed: one `IterationLog` per seed, in seed order."""
         t0 = clock()
@@ -244,25 +226,6 @@ class OffPolicyTrainer:
         return logs
 
     # ---- checkpointing ----------------------------------------------------------------------
-    def state_dicts(self) -> list[dict[str, Any]]:
-        """One state per seed, each exactly what that seed run alone would checkpoint."""
-        agent = self.agent.state_dict()
-        return [
-            {"iteration": self.iteration, "agent": split_state(agent, k, self.num_seeds), **s.state_dict()}
-            for k, s in enumerate(self.seeds)
-        ]
-
-    def load_state_dicts(self, states: Sequence[dict[str, Any]]) -> None:
-        iterations = {int(st["iteration"]) for st in states}
-        if len(iterations) != 1:
-            raise ValueError(
-                f"seeds checkpointed at different iterations ({sorted(iterations)}) cannot resume together"
-            )
-        self.iteration = iterations.pop()
-        self.agent.load_state_dict(merge_states([st["agent"] for st in states]))
-        for s, st in zip(self.seeds, states, strict=True):
-            s.load_state_dict(st)
-
     def total_env_steps(self) -> int:
         """Training env steps of the whole run, per seed (episodes are finished, so a lower bound)."""
         return self.cfg.schedule.total_env_steps(len(self.seeds[0].suite.train_tasks), self.cfg.horizon)

@@ -112,7 +112,7 @@ def evaluate_seeds(
             chunks = [t[start : start + per_seed] for t in tasks]
             e = len(chunks[0])
             vec.set_tasks([task for chunk in chunks for task in chunk])
-            agent.reset(k_seeds * e, generators[0] if k_seeds == 1 else list(generators))
+            agent.reset(k_seeds * e, list(generators))
             latent = np.full((k_seeds * e, agent.latent_dim), np.nan, np.float32)
 
             def between(slots: np.ndarray, done: np.ndarray, latent: np.ndarray = latent) -> None:

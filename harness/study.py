@@ -92,7 +92,7 @@ class StudyOptions:
     progress: bool = True
     """One line per finished cell on stderr."""
     batch_seeds: bool | None = None
-    """Train the seeds of each SAC-family cell together in one job, as one batched agent (issue #11;
+    """Train the seeds of each cell together in one job, as one batched agent (issue #11;
     `harness.executors.run_grid`); None: on when the study's device is a CUDA device."""
 
     def seeds_batched(self) -> bool:

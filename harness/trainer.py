@@ -44,6 +44,6 @@ TRAINERS: dict[str, type] = {"off-policy": OffPolicyTrainer, "on-policy": OnPoli
 
 def make_trainer(cfgs: Sequence[Any], suites: Sequence[Any], agent: Any) -> Trainer:
     """The loop of the method's family for seeds ``cfgs`` (one config and suite per seed, in the agent's
-    seed order): off-policy (SAC family, any K) or on-policy (recurrent PPO family, K = 1)."""
+    seed order): off-policy (SAC family) or on-policy (recurrent PPO family), each for any K."""
     trainer: Trainer = TRAINERS[get_method(cfgs[0].method).family](cfgs, suites, agent)
     return trainer

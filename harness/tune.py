@@ -33,7 +33,6 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from harness.registry import get_method
 from harness.tracking import TrackingError, default_tracking_uri
 from harness.tuning.objective import Objective
 from harness.tuning.options import PRUNERS, StudyOptions, TuneResult
@@ -148,8 +147,6 @@ def _worker_entry(share: _Share) -> None:
 def tune(spec: TuneSpec, opts: StudyOptions) -> TuneResult:
     """Run ``opts.trials`` more trials of the study over ``opts.workers`` processes, then summarise."""
     resolve_device(opts.device)  # an unavailable device is refused before any study or run exists
-    if opts.trial_seeds and not get_method(spec.method).trains_seeds_together:
-        raise ValueError(f"--trial-seeds trains SAC-family methods only; {spec.method} trains one seed per process")
     evals = validate(spec)
     spec, notes = drop_inert(spec)  # before the study exists: its stored signature lists what is searched
     for note in notes:

@@ -82,8 +82,7 @@ def test_an_update_reads_nothing_back_to_the_host(method: str) -> None:
         trainer.close()
     assert calls == []
     assert stats and all(isinstance(v, (torch.Tensor, float)) for v in stats.values())
-    per_seed = (1,) if get_method(method).family == "off-policy" else ()  # [K] per seed; learn: one seed, 0-dim
-    assert all(v.shape == per_seed for v in stats.values() if isinstance(v, torch.Tensor))
+    assert all(v.shape == (1,) for v in stats.values() if isinstance(v, torch.Tensor))  # [K]: one value per seed
 
 
 @pytest.mark.parametrize("method", METHODS)

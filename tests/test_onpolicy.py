@@ -59,14 +59,17 @@ def test_trials_from_rollout_pads_trials_and_marks_episode_ends() -> None:
     )
     raw = [np.full((5, 1), 2.0, np.float32), np.full((3, 1), -2.0, np.float32)]
     trials = trials_from_rollout(out, raw)
-    assert trials.obs.shape == (2, 5, 1) and trials.rew.shape == (2, 5)
-    assert trials.mask.tolist() == [[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]]
-    assert trials.episode_end.tolist() == [[0, 1, 0, 0, 1], [1, 0, 1, 0, 0]]
-    assert trials.raw_act[1, :, 0].tolist() == [-2, -2, -2, 0, 0] and trials.obs[1, 2, 0] == 12.0
-    assert trials.num_steps == 8 and trials.select(torch.tensor([1])).num_trials == 1
+    assert trials.obs.shape == (1, 2, 5, 1) and trials.rew.shape == (1, 2, 5)  # one seed
+    assert trials.mask.tolist() == [[[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]]]
+    assert trials.episode_end.tolist() == [[[0, 1, 0, 0, 1], [1, 0, 1, 0, 0]]]
+    assert trials.raw_act[0, 1, :, 0].tolist() == [-2, -2, -2, 0, 0] and trials.obs[0, 1, 2, 0] == 12.0
+    assert trials.take(torch.tensor([[1]])).num_trials == 1
+    two_seeds = trials_from_rollout(out, raw, num_seeds=2)  # seed-major slots: one trial per seed
+    assert two_seeds.mask.tolist() == [[[1, 1, 1, 1, 1]], [[1, 1, 1, 0, 0]]]
+    torch.testing.assert_close(two_seeds.take(torch.tensor([[0], [0]])).obs, two_seeds.obs)
     with pytest.raises(RuntimeError, match="recorded"):
         trials_from_rollout(out, [raw[0], raw[0]])
-    on_device = trials_from_rollout(out, raw, "meta")  # the agent's device, wherever that is
+    on_device = trials_from_rollout(out, raw, 1, "meta")  # the agent's device, wherever that is
     assert {getattr(on_device, f).device.type for f in on_device.__dataclass_fields__} == {"meta"}
 
 
@@ -108,11 +111,12 @@ def test_resume_from_a_checkpoint_is_bit_identical(method: str, tmp_path: Path) 
     straight.close()
     first = _build(method)
     first.run_iteration(time.perf_counter)
-    meta = checkpoint.Meta("run", "hash", "{}", "exp", first.iteration, first.env_steps)
-    checkpoint.save(tmp_path / "ck.pt", meta, first.state_dict())
+    meta = checkpoint.Meta("run", "hash", "{}", "exp", first.iteration, first.seeds[0].env_steps)
+    (state,) = first.state_dicts()
+    checkpoint.save(tmp_path / "ck.pt", meta, state)
     first.close()
     resumed = _build(method)  # a fresh process: new agent, new envs, then the checkpoint
-    resumed.load_state_dict(checkpoint.load(tmp_path / "ck.pt")[1])
+    resumed.load_state_dicts([checkpoint.load(tmp_path / "ck.pt")[1]])
     assert resumed.iteration == 1
     got = [_metrics(resumed.run_iteration(time.perf_counter)[0]) for _ in range(2)]
     resumed.close()
@@ -150,7 +154,7 @@ def test_harness_run_tracks_an_on_policy_run_like_any_other(method: str, mlflow_
 @pytest.mark.parametrize("method", METHODS)
 def test_the_loop_streams_live_on_the_agents_device_and_metrics_come_back_in_one_fetch(method: str) -> None:
     trainer = _build(method)
-    assert {trainer.generators[n].device for n in TORCH_STREAMS} == {trainer.agent.device}
+    assert {trainer.seeds[0].generators[n].device for n in TORCH_STREAMS} == {trainer.agent.device}
     with host_reads() as calls:
         [log] = trainer.run_iteration(time.perf_counter)
     trainer.close()
@@ -164,15 +168,15 @@ def test_a_generator_state_from_another_device_type_resumes_deterministically(me
     """A CUDA checkpoint resumed on the CPU: its 16-byte Philox states cannot be set, the streams are reseeded."""
     first = _build(method)
     first.run_iteration(time.perf_counter)
-    state = first.state_dict()
+    (state,) = first.state_dicts()
     first.close()
     foreign = torch.arange(16, dtype=torch.uint8)
     state["generators"] = {n: foreign for n in state["generators"]}
-    state["agent"]["generator"] = foreign
+    state["agent"]["generators"] = [foreign]
     runs = []
     for _ in range(2):
         resumed = _build(method)
-        resumed.load_state_dict(copy.deepcopy(state))  # Adam steps the loaded tensors in place
+        resumed.load_state_dicts([copy.deepcopy(state)])  # Adam steps the loaded tensors in place
         runs.append(_metrics(resumed.run_iteration(time.perf_counter)[0]))
         resumed.close()
     assert runs[0] == runs[1]

@@ -174,18 +174,18 @@ def _trials(n: int):
 
     g = torch.Generator().manual_seed(1)
     length = 6
-    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
-    end = torch.zeros(n, length)
-    end[:, 2] = end[:, -1] = 1.0
+    r = lambda *s: torch.randn(1, *s, generator=g)  # noqa: E731  (one seed)
+    end = torch.zeros(1, n, length)
+    end[:, :, 2] = end[:, :, -1] = 1.0
     return TrialBatch(
         obs=r(n, length, 2),
         act=r(n, length, 2),
         raw_act=r(n, length, 2),
         rew=r(n, length),
         next_obs=r(n, length, 2),
-        terminated=torch.zeros(n, length),
+        terminated=torch.zeros(1, n, length),
         episode_end=end,
-        mask=torch.ones(n, length),
+        mask=torch.ones(1, n, length),
     )
 
 
@@ -213,7 +213,7 @@ def test_ccm_infonce_trains_w_after_pretraining_only_when_always(mode: str, w_mo
     assert any(not torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))  # the Q loss still trains it
 
 
-TRAINING_MODULES = ("budgets", "config", "onpolicy", "offpolicy", "trainer", "schedule")
+TRAINING_MODULES = ("budgets", "config", "lockstep", "onpolicy", "offpolicy", "trainer", "schedule")
 
 
 def test_budgets_config_and_the_loops_do_not_import_each_other_in_a_circle() -> None:

@@ -12,7 +12,6 @@ import torch
 from baselines.ppo import (
     PPOConfig,
     PPOData,
-    RunningMeanStd,
     explained_variance,
     gae,
     gaussian_entropy,
@@ -21,11 +20,12 @@ from baselines.ppo import (
     ppo_losses,
     ppo_update,
     prepare_trials,
-    real_rows,
     scale_rewards,
     step_to_device,
+    take_trials,
     trial_last_step,
 )
+from baselines.recurrent import RunningMeanStd
 from tests.device_checks import count_host_copies, host_reads
 
 GAMMA, LAM = 0.9, 0.8
@@ -131,32 +131,51 @@ def test_trials_are_one_episode_for_gae_and_end_terminal() -> None:
     rewards = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 9.0]])
     values = torch.tensor([[0.5, 1.0, 1.5], [0.5, 1.0, 7.0]])
     mask = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
-    data = prepare_trials(rewards, values, torch.zeros(2, 3), mask, RunningMeanStd(1), cfg)
+    data = prepare_trials(rewards[None], values[None], torch.zeros(1, 2, 3), mask[None], RunningMeanStd(1), cfg)
     term = torch.tensor([[0.0, 0.0, 1.0]])
     expected0 = gae(rewards[:1], values[:1], term, NO, NO, GAMMA, LAM).advantages
     expected1 = gae(rewards[1:, :2], values[1:, :2], torch.tensor([[0.0, 1.0]]), NO[:, :2], NO[:, :2], GAMMA, LAM)
-    torch.testing.assert_close(data.advantages[:1], expected0)
-    torch.testing.assert_close(data.advantages[1, :2], expected1.advantages[0])
-    assert data.advantages[1, 2] == 0 and data.returns[1, 2] == 0
+    torch.testing.assert_close(data.advantages[0, :1], expected0)
+    torch.testing.assert_close(data.advantages[0, 1, :2], expected1.advantages[0])
+    assert data.advantages[0, 1, 2] == 0 and data.returns[0, 1, 2] == 0
     torch.testing.assert_close(trial_last_step(mask), torch.tensor([[0.0, 0, 1], [0, 1, 0]]))
 
 
 def test_advantage_normalisation_uses_real_steps_only() -> None:
     cfg = PPOConfig(normalize_rewards=False)
-    mask = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    mask = torch.tensor([[[1.0, 1.0, 1.0, 0.0]]])
     data = prepare_trials(
-        torch.tensor([[1.0, -2.0, 3.0, 50.0]]), torch.zeros(1, 4), torch.zeros(1, 4), mask, RunningMeanStd(1), cfg
+        torch.tensor([[[1.0, -2.0, 3.0, 50.0]]]),
+        torch.zeros(1, 1, 4),
+        torch.zeros(1, 1, 4),
+        mask,
+        RunningMeanStd(1),
+        cfg,
     )
     real = data.advantages[mask.bool()]
     assert abs(float(real.mean())) < 1e-6 and abs(float(real.std(unbiased=False)) - 1.0) < 1e-4
-    assert data.advantages[0, 3] == 0
+    assert data.advantages[0, 0, 3] == 0
+
+
+def test_advantages_are_normalised_per_seed() -> None:
+    """Two seeds with rewards on different scales: each seed's advantages are standardised on its own."""
+    cfg = PPOConfig(normalize_rewards=False)
+    rewards = torch.tensor([[[1.0, -2.0, 3.0]], [[100.0, 0.0, -40.0]]])
+    data = prepare_trials(
+        rewards, torch.zeros(2, 1, 3), torch.zeros(2, 1, 3), torch.ones(2, 1, 3), RunningMeanStd(1), cfg
+    )
+    for k in range(2):
+        alone = prepare_trials(
+            rewards[k : k + 1], *(torch.zeros(1, 1, 3),) * 2, torch.ones(1, 1, 3), RunningMeanStd(1), cfg
+        )
+        torch.testing.assert_close(data.advantages[k], alone.advantages[0])
 
 
 def test_reward_scaling_divides_by_the_std_of_the_discounted_return() -> None:
     cfg = PPOConfig(discount=0.5, normalize_rewards=True, reward_clip=100.0)
     rms = RunningMeanStd(1)
-    rewards = torch.tensor([[2.0, 2.0, 2.0], [4.0, 0.0, 0.0]])
-    mask = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    rewards = torch.tensor([[[2.0, 2.0, 2.0], [4.0, 0.0, 0.0]]])
+    mask = torch.tensor([[[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]]])
     scaled = scale_rewards(rewards, mask, rms, cfg)
     returns = np.array([2.0, 3.0, 3.5, 4.0, 2.0])  # ret_t = .5·ret_{t−1} + r_t, per trial, real steps only
     assert rms.mean.item() == pytest.approx(returns.mean(), rel=1e-3)
@@ -169,14 +188,30 @@ def test_running_mean_std_matches_the_statistics_of_all_samples() -> None:
     parts = [rng.normal(3.0, 2.0, size=(n, 2)) for n in (5, 17, 40)]
     rms = RunningMeanStd(2)
     for p in parts:
-        rms.update(torch.as_tensor(p))
+        rms.update(torch.as_tensor(p)[None])
     allx = np.concatenate(parts)
-    np.testing.assert_allclose(rms.mean.numpy(), allx.mean(0), rtol=1e-4)
-    np.testing.assert_allclose(rms.var.numpy(), allx.var(0), rtol=1e-3)
+    np.testing.assert_allclose(rms.mean[0].numpy(), allx.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(rms.var[0].numpy(), allx.var(0), rtol=1e-3)
     clone = RunningMeanStd(2)
     clone.load_state_dict(rms.state_dict())
-    x = torch.randn(3, 2)
+    x = torch.randn(1, 3, 2)
     torch.testing.assert_close(clone.normalize(x), rms.normalize(x))
+
+
+def test_running_statistics_weight_samples_by_the_mask_and_keep_seeds_apart() -> None:
+    """A masked update equals an update with the real samples alone, per seed; a seed with no real sample
+    keeps its statistics."""
+    x = torch.arange(24.0).reshape(2, 6, 2)
+    mask = torch.tensor([[1.0, 1.0, 0.0, 1.0, 0.0, 0.0], [0.0] * 6])
+    both = RunningMeanStd(2, num_seeds=2)
+    both.update(x, mask)
+    alone = RunningMeanStd(2)
+    alone.update(x[0, mask[0].bool()][None])
+    torch.testing.assert_close(both.mean[0], alone.mean[0])
+    torch.testing.assert_close(both.var[0], alone.var[0])
+    torch.testing.assert_close(both.mean[1], torch.zeros(2, dtype=torch.float64))
+    torch.testing.assert_close(both.var[1], torch.ones(2, dtype=torch.float64))
+    assert both.count.tolist() == pytest.approx([3.0001, 1e-4])
 
 
 def test_gaussian_log_prob_and_entropy() -> None:
@@ -188,29 +223,30 @@ def test_gaussian_log_prob_and_entropy() -> None:
     )
 
 
+U = torch.tensor([[[[1.0], [-1.0], [1.0], [-1.0]]]]).expand(1, 4, 4, 1).contiguous()  # [seed, trials, T, A]
+ADV = torch.tensor([1.0, -1.0, 1.0, -1.0]).expand(1, 4, 4).contiguous()
+
+
 def test_ppo_update_moves_the_policy_towards_positive_advantages() -> None:
-    torch.manual_seed(0)
-    mean = torch.nn.Parameter(torch.zeros(1))
-    log_std = torch.zeros(1)
-    u = torch.tensor([[[1.0], [-1.0], [1.0], [-1.0]]]).expand(4, 4, 1).contiguous()  # [trials, T, A]
-    adv = torch.tensor([1.0, -1.0, 1.0, -1.0]).expand(4, 4).contiguous()
-    old = gaussian_log_prob(u, mean.detach().expand_as(u), log_std.expand_as(u))
-    data = PPOData(old, torch.zeros(4, 4), adv, torch.zeros(4, 4), torch.ones(4, 4))
+    mean = torch.nn.Parameter(torch.zeros(1, 1))  # [seed, A]
+    old = gaussian_log_prob(U, torch.zeros_like(U), torch.zeros_like(U))
+    data = PPOData(old, torch.zeros(1, 4, 4), ADV, torch.zeros(1, 4, 4), torch.ones(1, 4, 4))
 
     def evaluate(index: torch.Tensor):
-        m = mean.expand_as(u[index])
+        u = take_trials(U, index)
+        m = mean[:, None, None].expand_as(u)
         return (
-            gaussian_log_prob(u[index], m, log_std.expand_as(m)),
-            torch.zeros(len(index), 4),
-            torch.zeros(len(index), 4),
+            gaussian_log_prob(u, m, torch.zeros_like(m)),
+            torch.zeros(1, index.shape[1], 4),
+            torch.zeros(1, index.shape[1], 4),
         )
 
     opt = torch.optim.Adam([mean], lr=0.05)
-    stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, torch.Generator().manual_seed(0))
+    stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, [torch.Generator().manual_seed(0)])
     assert mean.item() > 0.1
     assert {"loss/policy", "loss/value", "entropy", "approx_kl", "clip_fraction", "grad_norm"} <= stats.keys()
     with pytest.raises(ValueError, match="minibatches"):
-        ppo_update(evaluate, [mean], opt, data, PPOConfig(), 1, 5, torch.Generator())
+        ppo_update(evaluate, [mean], opt, data, PPOConfig(), 1, 5, [torch.Generator()])
 
 
 def test_ppo_config_validates() -> None:
@@ -221,27 +257,26 @@ def test_ppo_config_validates() -> None:
 
 
 def _update_problem():
-    mean = torch.nn.Parameter(torch.zeros(1))
-    u = torch.tensor([[[1.0], [-1.0], [1.0], [-1.0]]]).expand(4, 4, 1).contiguous()
-    adv = torch.tensor([1.0, -1.0, 1.0, -1.0]).expand(4, 4).contiguous()
-    old = gaussian_log_prob(u, torch.zeros_like(u), torch.zeros_like(u))
-    data = PPOData(old, torch.zeros(4, 4), adv, torch.ones(4, 4), torch.ones(4, 4))
+    mean = torch.nn.Parameter(torch.zeros(1, 1))
+    old = gaussian_log_prob(U, torch.zeros_like(U), torch.zeros_like(U))
+    data = PPOData(old, torch.zeros(1, 4, 4), ADV, torch.ones(1, 4, 4), torch.ones(1, 4, 4))
 
     def evaluate(index: torch.Tensor):
-        m = mean.expand_as(u[index])
-        zeros = torch.zeros(len(index), 4)
-        return gaussian_log_prob(u[index], m, torch.zeros_like(m)), zeros, zeros + mean
+        u = take_trials(U, index)
+        m = mean[:, None, None].expand_as(u)
+        zeros = torch.zeros(1, index.shape[1], 4)
+        return gaussian_log_prob(u, m, torch.zeros_like(m)), zeros, zeros + mean[:, :, None]
 
     return mean, evaluate, data
 
 
-def test_ppo_update_reads_nothing_back_and_returns_0_dim_tensors() -> None:
+def test_ppo_update_reads_nothing_back_and_returns_one_value_per_seed() -> None:
     mean, evaluate, data = _update_problem()
     opt = torch.optim.Adam([mean], lr=0.05)
     with host_reads() as calls:
-        stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, torch.Generator().manual_seed(0))
+        stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 3, 2, [torch.Generator().manual_seed(0)])
     assert calls == []
-    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for v in stats.values())
+    assert all(isinstance(v, torch.Tensor) and v.shape == (1,) for v in stats.values())
     assert {"loss/policy", "grad_norm", "explained_variance"} <= stats.keys()
 
 
@@ -265,17 +300,17 @@ def test_the_minibatch_statistics_are_means_summed_in_float64() -> None:
     probe = [torch.nn.Parameter(mean.detach().clone())]
     probe_opt = torch.optim.Adam(probe, lr=0.05)
     for index in order:  # the same two steps by hand
-        u = torch.tensor([[[1.0], [-1.0], [1.0], [-1.0]]]).expand(4, 4, 1)[index]
-        m = probe[0].expand_as(u)
+        u = U[0, index]
+        m = probe[0][0].expand_as(u)
         losses = ppo_losses(
             gaussian_log_prob(u, m, torch.zeros_like(m)),
-            data.old_log_prob[index],
-            data.advantages[index],
-            torch.zeros(2, 4) + probe[0],
-            data.old_values[index],
-            data.returns[index],
+            data.old_log_prob[0, index],
+            data.advantages[0, index],
+            torch.zeros(2, 4) + probe[0][0],
+            data.old_values[0, index],
+            data.returns[0, index],
             torch.zeros(2, 4),
-            data.mask[index],
+            data.mask[0, index],
             PPOConfig(),
         )
         probe_opt.zero_grad()
@@ -283,7 +318,7 @@ def test_the_minibatch_statistics_are_means_summed_in_float64() -> None:
         torch.nn.utils.clip_grad_norm_(probe, PPOConfig().max_grad_norm)
         probe_opt.step()
         policy_losses.append(losses.policy.item())
-    stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 1, 2, gen)
+    stats = ppo_update(evaluate, [mean], opt, data, PPOConfig(), 1, 2, [gen])
     assert stats["loss/policy"].dtype == torch.float64
     assert float(stats["loss/policy"]) == (policy_losses[0] + policy_losses[1]) / 2
 
@@ -297,30 +332,22 @@ def test_explained_variance_is_a_tensor_and_nan_where_returns_are_constant() -> 
     assert torch.isnan(explained_variance(torch.zeros(1, 4), torch.ones(1, 4), mask))
 
 
-def test_real_rows_index_the_real_steps_as_a_boolean_mask_does() -> None:
-    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
-    x = torch.arange(18.0).reshape(3, 3, 2)
-    rows = real_rows(mask)
-    assert rows.tolist() == [0, 1, 3, 6, 7, 8]
-    torch.testing.assert_close(x.flatten(0, 1)[rows], x[mask.bool()])
-
-
 def test_running_statistics_live_on_their_device_and_load_from_cpu_tensors() -> None:
     rms = RunningMeanStd(2, "meta")
     assert rms.mean.device.type == "meta" and rms.var.dtype == torch.float64
     cpu = RunningMeanStd(2)
-    cpu.update(torch.randn(5, 2, generator=torch.Generator().manual_seed(0)))
+    cpu.update(torch.randn(1, 5, 2, generator=torch.Generator().manual_seed(0)))
     rms.load_state_dict(cpu.state_dict())
-    assert rms.mean.device.type == "meta" and rms.count == cpu.count
+    assert rms.mean.device.type == "meta" and rms.count.device.type == "meta"
 
 
 def test_a_step_crosses_to_the_device_in_one_copy(monkeypatch: pytest.MonkeyPatch) -> None:
     act, rew, active = np.ones((3, 2), np.float32), np.arange(3, dtype=np.float32), np.array([True, False, True])
     with count_host_copies(monkeypatch) as copies:
-        a, r, on = step_to_device(torch.device("cpu"), act, rew, active)
+        a, r, on = step_to_device(torch.device("cpu"), 1, act, rew, active)
     assert len(copies) == 1
-    torch.testing.assert_close(a, torch.ones(3, 2))
-    assert r[:, 0].tolist() == [0.0, 1.0, 2.0] and on[:, 0].tolist() == [1.0, 0.0, 1.0]
-    raw, clipped = host_actions(torch.tensor([[-3.0, 0.5], [2.0, -0.25]]))
+    torch.testing.assert_close(a, torch.ones(1, 3, 2))
+    assert r[0, :, 0].tolist() == [0.0, 1.0, 2.0] and on[0, :, 0].tolist() == [1.0, 0.0, 1.0]
+    raw, clipped = host_actions(torch.tensor([[[-3.0, 0.5], [2.0, -0.25]]]))
     np.testing.assert_array_equal(clipped, [[-1.0, 0.5], [1.0, -0.25]])
     assert raw[0, 0] == -3.0 and clipped.dtype == np.float32

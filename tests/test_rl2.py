@@ -58,8 +58,8 @@ def test_hidden_state_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
     agent.end_episode(np.array([0, 1]), infer=False)  # infer is irrelevant to a recurrent agent
     agent.end_episode(np.array([2]), infer=True)
     torch.testing.assert_close(agent.h, h)
-    torch.testing.assert_close(agent.belief_mean(), h.numpy())
-    assert agent.new_episode.squeeze(1).tolist() == [1.0, 1.0, 1.0]
+    torch.testing.assert_close(agent.belief_mean(), h[0].numpy())
+    assert agent.new_episode.flatten().tolist() == [1.0, 1.0, 1.0]
     agent.reset(3, torch.Generator().manual_seed(1))  # new task = new trial
     assert torch.count_nonzero(agent.h) == 0 and torch.count_nonzero(agent.prev_act) == 0
     assert torch.count_nonzero(agent.new_episode) == 0
@@ -72,8 +72,8 @@ def test_inactive_slots_keep_their_state() -> None:
     _step(agent, obs)
     h = agent.h.clone()
     _step(agent, obs, active=np.array([True, False, True]))
-    torch.testing.assert_close(agent.h[1], h[1])
-    assert not torch.equal(agent.h[0], h[0])
+    torch.testing.assert_close(agent.h[0, 1], h[0, 1])
+    assert not torch.equal(agent.h[0, 0], h[0, 0])
     assert [len(r) for r in agent.raw_actions()] == [2, 1, 2]
 
 
@@ -82,12 +82,12 @@ def test_the_gru_input_carries_the_previous_action_reward_and_new_episode_flag()
     obs = np.zeros((2, OBS), np.float32)
     agent.reset(2, torch.Generator().manual_seed(1))
     act = _step(agent, obs, rew=0.7)
-    np.testing.assert_allclose(agent.prev_act.numpy(), act)
+    np.testing.assert_allclose(agent.prev_act[0].numpy(), act)
     np.testing.assert_allclose(agent.prev_rew.numpy(), 0.7)
     agent.end_episode(np.array([1]), infer=True)
-    assert agent.new_episode.squeeze(1).tolist() == [0.0, 1.0]
+    assert agent.new_episode.flatten().tolist() == [0.0, 1.0]
     _step(agent, obs)
-    assert agent.new_episode.squeeze(1).tolist() == [0.0, 0.0]
+    assert agent.new_episode.flatten().tolist() == [0.0, 0.0]
 
 
 def test_actions_are_clipped_gaussian_samples_in_range() -> None:
@@ -118,9 +118,9 @@ def test_sequence_inputs_reproduce_the_acting_computation() -> None:
     )
     trials = trials_from_rollout(out, agent.raw_actions())
     trainer.close()
-    assert trials.episode_end.sum(1).tolist() == [3.0, 3.0]
+    assert trials.episode_end.sum(-1).tolist() == [[3.0, 3.0]]
     with torch.no_grad():
-        mean, _, _ = agent.net.heads(agent.net.unroll(agent.sequence_inputs(trials)))
+        mean, _, _ = agent.net.heads(agent.net.gru.unroll(agent.sequence_inputs(trials))[0])
     torch.testing.assert_close(mean, trials.raw_act, atol=1e-5, rtol=1e-5)
 
 
@@ -143,7 +143,7 @@ def test_ppo_trains_rl2_end_to_end_through_the_gru() -> None:
     before = {n: p.detach().clone() for n, p in agent.net.named_parameters()}
     stats = agent.learn(trials, 2, 1)
     changed = {n for n, p in agent.net.named_parameters() if not torch.equal(before[n], p)}
-    assert {"gru.weight_ih_l0", "gru.weight_hh_l0", "state_embed.weight", "pi.mean.weight"} <= changed
+    assert {"gru.weight_ih", "gru.weight_hh", "state_embed.weight", "pi.mean.weight"} <= changed
     assert all(np.isfinite(float(v)) for v in stats.values())
 
 
@@ -178,9 +178,9 @@ def test_condition_reads_a_context_as_one_episode() -> None:
     agent.reset(3, torch.Generator().manual_seed(1))
     ctx = TransitionBatch(*(torch.randn(2, 5, d) for d in (OBS, ACT, 1, OBS)), torch.zeros(2, 5, 1))
     agent.condition(np.array([0, 2]), ctx)
-    assert torch.count_nonzero(agent.h[1]) == 0 and torch.count_nonzero(agent.h[0]) > 0
-    torch.testing.assert_close(agent.prev_act[2], ctx.act[1, -1])
-    assert agent.new_episode.squeeze(1).tolist() == [1.0, 0.0, 1.0]
+    assert torch.count_nonzero(agent.h[0, 1]) == 0 and torch.count_nonzero(agent.h[0, 0]) > 0
+    torch.testing.assert_close(agent.prev_act[0, 2], ctx.act[1, -1])
+    assert agent.new_episode.flatten().tolist() == [1.0, 0.0, 1.0]
 
 
 def test_learn_reads_nothing_back_to_the_host() -> None:
@@ -191,4 +191,4 @@ def test_learn_reads_nothing_back_to_the_host() -> None:
         stats = agent.learn(trials, 2, 2)  # several minibatch steps: the statistics are summed on the device
     assert calls == []
     assert {k for k, v in stats.items() if isinstance(v, float)} == {"lr"}
-    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
+    assert all(v.shape == (1,) for v in stats.values() if isinstance(v, torch.Tensor))  # one value per seed

@@ -158,7 +158,7 @@ def test_numpy_state_round_trips_bit_for_bit_through_a_weights_only_file(tmp_pat
     meta = checkpoint.Meta("r", "h", "{}", "e", 3, 30)
     checkpoint.save(tmp_path / "c.pt", meta, state)
     raw = torch.load(tmp_path / "c.pt", weights_only=True)  # loads without any allow-listed global
-    assert raw["format"] == checkpoint.FORMAT == 3
+    assert raw["format"] == checkpoint.FORMAT == 4
     got_meta, got = checkpoint.load(tmp_path / "c.pt")
     assert got_meta == meta
     for key in ("ints", "flags"):
@@ -192,7 +192,7 @@ def test_checkpoint_of_another_config_or_format_is_refused_and_nothing_changes(
     # a checkpoint of another format (plain containers, so it loads) names both format numbers
     torch.save({"format": 1, "run_id": seed0.info.run_id, "config": {}, "trainer": {}}, misplaced)
     err = _err(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
-    assert "has format 1, this version reads format 3" in err
+    assert "has format 1, this version reads format 4" in err
     # this format without its run id
     meta, state = checkpoint.load(own)
     torch.save({"format": checkpoint.FORMAT, "meta": {"config_hash": meta.config_hash}, "trainer": {}}, misplaced)

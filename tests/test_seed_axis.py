@@ -155,9 +155,3 @@ def test_a_seeds_slice_of_the_state_is_its_lone_state_and_merging_the_slices_res
     _train(further, _data(method, list(SEEDS))[:2])
     with pytest.raises(ValueError, match="different steps"):  # Adam's step count: 1 in one, 2 in the other
         merge_states([slices[0], split_state(further.state_dict(), 0, len(SEEDS))])
-
-
-def test_on_policy_methods_refuse_several_seeds_in_one_agent() -> None:
-    spec, cfg, obs_dim = _setup("rl2")
-    with pytest.raises(ValueError, match="one seed per process"):
-        spec.build_seeds(cfg.algo, obs_dim, 2, [0, 1], torch.device("cpu"))

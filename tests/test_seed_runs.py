@@ -41,7 +41,7 @@ def _assert_same_numbers(uri: str, got_id: str, want_id: str) -> None:
             assert math.isclose(a, b, rel_tol=1e-4, abs_tol=1e-5), (k, a, b)
 
 
-@pytest.mark.parametrize("method", ["pearl", "metacard"])
+@pytest.mark.parametrize("method", ["pearl", "metacard", "rl2", "varibad"])
 def test_seeds_trained_together_log_the_numbers_of_each_seed_run_alone(
     method: str, mlflow_uri: str, tmp_path: Path
 ) -> None:
@@ -110,7 +110,7 @@ def test_seeds_resuming_from_different_iterations_train_in_groups(mlflow_uri: st
         _assert_same_numbers(mlflow_uri, out.run_id, alone.run_id)
 
 
-def test_cli_seeds_makes_one_run_per_seed_and_refuses_on_policy_methods(
+def test_cli_seeds_makes_one_run_per_seed_and_refuses_a_repeated_seed(
     mlflow_uri: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     base = ["run", "--env", ENV, "--budget", "smoke", "--tracking-uri", mlflow_uri, "--no-progress"]
@@ -118,8 +118,5 @@ def test_cli_seeds_makes_one_run_per_seed_and_refuses_on_policy_methods(
     assert main([*base, "--method", "sac", "--seeds", "3", "4"]) == 0
     out = capsys.readouterr().out
     assert "seed 3: finished: MLflow run" in out and "seed 4: finished: MLflow run" in out
-    assert main([*base, "--method", "rl2", "--seeds", "0", "1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["harness: error: --seeds trains SAC-family methods only; run rl2 once per --seed"]
     assert main([*base, "--method", "sac", "--seeds", "3", "3"]) == 2
     assert "each seed once" in capsys.readouterr().err

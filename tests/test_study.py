@@ -302,7 +302,7 @@ def test_a_batched_group_trains_only_the_seeds_not_finished(mlflow_uri: str, tmp
     assert len(_experiment_runs(MlflowClient(mlflow_uri), "partial")) == 3
 
 
-def test_seed_groups_batch_sac_family_seeds_of_one_config_only() -> None:
+def test_seed_groups_batch_the_seeds_of_one_config_only() -> None:
     cells = [
         *expand(["metacard"], ENVS, [1, 0], variants=["default", "no-lcard"]),
         *expand(["rl2"], ENVS, [0, 1]),
@@ -312,8 +312,7 @@ def test_seed_groups_batch_sac_family_seeds_of_one_config_only() -> None:
     assert names == [
         ["metacard point-robot s0", "metacard point-robot s1"],  # seed order: the order its locks are taken in
         ["metacard[no-lcard] point-robot s0", "metacard[no-lcard] point-robot s1"],
-        ["rl2 point-robot s0"],  # on-policy: one seed per process
-        ["rl2 point-robot s1"],
+        ["rl2 point-robot s0", "rl2 point-robot s1"],  # on-policy methods have the seed axis too
         ["pearl point-robot-wind s0"],
     ]
     assert seed_groups(cells, [0, 2], False) == [[0], [2]]

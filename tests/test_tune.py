@@ -310,9 +310,3 @@ def test_trial_seeds_train_a_trials_seeds_together_for_the_same_value(
     expected = [a0, (a0 + b0) / 2, (a1 + b0) / 2, (a1 + b1) / 2]
     assert list(together.intermediate_values.values()) == pytest.approx(expected, rel=1e-9)
     assert expected[-1] == pytest.approx(together.value, rel=1e-9)
-
-    capsys.readouterr()
-    tuner("--trials", "1", "--method", "rl2", "--seeds", "0", "1", "--trial-seeds", code=2)
-    refused = "harness: error: --trial-seeds trains SAC-family methods only; rl2 trains one seed per process"
-    assert _err(capsys) == refused
-    assert not (tuner.tmp / "optuna.db").exists()  # refused before anything was created

@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.varibad import TrialBuffer, VariBADAgent, VariBADConfig, gaussian_kl, kl_to_previous, subsample
+from baselines.varibad import (
+    TrialBuffer,
+    VariBADAgent,
+    VariBADConfig,
+    gaussian_kl,
+    kl_to_previous,
+    load_buffer_states,
+    stack_buffer_states,
+    subsample,
+)
 from harness.collect import rollout
 from harness.config import resolve
 from harness.onpolicy import trials_from_rollout
@@ -65,37 +74,38 @@ def _random_trials(n: int = 3, length: int = 6, seed: int = 0) -> TrialBatch:
     episode_end = torch.zeros(n, length)
     episode_end[:, 2] = 1.0
     act = torch.rand(n, length, ACT, generator=g) * 2 - 1
-    return TrialBatch(
-        obs=torch.randn(n, length, OBS, generator=g) * mask[..., None],
-        act=act * mask[..., None],
-        raw_act=act * mask[..., None],
-        rew=torch.randn(n, length, generator=g) * mask,
-        next_obs=torch.randn(n, length, OBS, generator=g) * mask[..., None],
-        terminated=torch.zeros(n, length),
-        episode_end=episode_end * mask,
-        mask=mask,
-    )
+    fields = {
+        "obs": torch.randn(n, length, OBS, generator=g) * mask[..., None],
+        "act": act * mask[..., None],
+        "raw_act": act * mask[..., None],
+        "rew": torch.randn(n, length, generator=g) * mask,
+        "next_obs": torch.randn(n, length, OBS, generator=g) * mask[..., None],
+        "terminated": torch.zeros(n, length),
+        "episode_end": episode_end * mask,
+        "mask": mask,
+    }
+    return TrialBatch(**{k: v[None] for k, v in fields.items()})  # one seed
 
 
 def test_belief_starts_at_the_learned_prior_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
     agent = _agent()
     agent.reset(3, torch.Generator().manual_seed(1))
     with torch.no_grad():
-        prior_mu, prior_logvar = agent.encoder.posterior(torch.zeros(1, agent.cfg.encoder_hidden))
-    torch.testing.assert_close(agent.mu, prior_mu.expand(3, -1))
-    torch.testing.assert_close(agent.logvar, prior_logvar.expand(3, -1))
+        prior_mu, prior_logvar = agent.encoder.posterior(torch.zeros(1, 1, agent.cfg.encoder_hidden))
+    torch.testing.assert_close(agent.mu, prior_mu.expand(1, 3, -1))
+    torch.testing.assert_close(agent.logvar, prior_logvar.expand(1, 3, -1))
     obs = np.random.default_rng(0).normal(size=(3, OBS)).astype(np.float32)
     for _ in range(3):
         _step(agent, obs)
     mu = agent.mu.clone()
-    assert not torch.allclose(mu, prior_mu.expand(3, -1))
+    assert not torch.allclose(mu, prior_mu.expand(1, 3, -1))
     agent.end_episode(np.array([0, 1, 2]), infer=False)
     torch.testing.assert_close(agent.mu, mu)
-    np.testing.assert_array_equal(agent.belief_mean(), mu.numpy())
+    np.testing.assert_array_equal(agent.belief_mean(), mu[0].numpy())
     _step(agent, obs, active=np.array([True, False, True]))
-    torch.testing.assert_close(agent.mu[1], mu[1])  # an inactive slot's belief does not move
+    torch.testing.assert_close(agent.mu[0, 1], mu[0, 1])  # an inactive slot's belief does not move
     agent.reset(3, torch.Generator().manual_seed(1))
-    torch.testing.assert_close(agent.mu, prior_mu.expand(3, -1))
+    torch.testing.assert_close(agent.mu, prior_mu.expand(1, 3, -1))
 
 
 def test_gaussian_kl_by_hand() -> None:
@@ -117,24 +127,27 @@ def test_kl_is_to_the_previous_posterior_with_a_standard_normal_before_the_prior
 
 
 def test_subsample_picks_distinct_valid_indices_and_zero_weights_filler() -> None:
-    valid = torch.tensor([[1.0, 1, 1, 1, 1, 1], [1, 1, 0, 0, 0, 0]])
-    index, weight = subsample(valid, 4, torch.Generator().manual_seed(0))
+    valid = torch.tensor([[[1.0, 1, 1, 1, 1, 1], [1, 1, 0, 0, 0, 0]]])  # one seed, two rows
+    index, weight = subsample(valid, 4, [torch.Generator().manual_seed(0)])
+    index, weight = index[0], weight[0]
     assert index.shape == (2, 4)
     assert len(set(index[0].tolist())) == 4 and weight[0].tolist() == [1.0] * 4
     assert set(index[1, :2].tolist()) == {0, 1} and weight[1].tolist() == [1.0, 1.0, 0.0, 0.0]
-    everything, w = subsample(valid, None, torch.Generator())
-    assert everything.shape == (2, 6) and torch.equal(w, valid)
+    everything, w = subsample(valid, None, [torch.Generator()])
+    assert everything.shape == (1, 2, 6) and torch.equal(w, valid)
 
 
 def test_elbo_terms_match_a_hand_computation_over_every_posterior_and_every_transition() -> None:
     agent = _agent(decode_state=True, subsample_elbos=None, subsample_decodes=None, tbptt_steps=None)
     trials = _random_trials()
-    gen_state = agent.generator.get_state()
+    gen_state = agent.generators[0].get_state()
     terms = agent.vae_losses(trials)
     with torch.no_grad():
-        mu, logvar = agent.encoder.posteriors(trials)  # [n, T + 1, Z]
+        mu, logvar = (x[0] for x in agent.encoder.posteriors(trials))  # [n, T + 1, Z] of the one seed
         eps = torch.randn(mu.shape, generator=torch.Generator().set_state(gen_state))
-        lengths = trials.mask.sum(1).long().tolist()
+        trials = trials.seed(0)
+        obs, act, next_obs, rewards = trials.obs[0], trials.act[0], trials.next_obs[0], trials.rew[0]
+        lengths = trials.mask[0].sum(1).long().tolist()
         rew, state, kl = 0.0, 0.0, 0.0
         for i, length in enumerate(lengths):
             for t in range(length + 1):  # q_0 (prior) .. q_T
@@ -145,11 +158,11 @@ def test_elbo_terms_match_a_hand_computation_over_every_posterior_and_every_tran
                 kl += float(
                     0.5 * (prev_lv - logvar[i, t] - 1 + var / prev_var + (mu[i, t] - prev_mu) ** 2 / prev_var).sum()
                 )
-                for j in range(length):  # decode the whole trial, past and future
-                    r_hat = agent.reward_decoder(m, trials.obs[i, j], trials.act[i, j], trials.next_obs[i, j])
-                    rew += float((r_hat - trials.rew[i, j]) ** 2)
-                    s_hat = agent.state_decoder(m, trials.obs[i, j], trials.act[i, j])
-                    state += float(((s_hat - trials.next_obs[i, j]) ** 2).mean())
+                for j in range(length):  # decode the whole trial, past and future ([None]: the seed axis)
+                    r_hat = agent.reward_decoder(m[None], obs[i, j][None], act[i, j][None], next_obs[i, j][None])
+                    rew += float((r_hat - rewards[i, j]) ** 2)
+                    s_hat = agent.state_decoder(m[None], obs[i, j][None], act[i, j][None])
+                    state += float(((s_hat - next_obs[i, j]) ** 2).mean())
     n = len(lengths)
     assert terms.reward.item() == pytest.approx(rew / n, rel=1e-4)
     assert terms.state.item() == pytest.approx(state / n, rel=1e-4)
@@ -164,7 +177,7 @@ def test_subsampled_elbo_is_finite_and_tbptt_keeps_gradients_flowing() -> None:
     terms = agent.vae_losses(_random_trials())
     terms.total(agent.cfg).backward()
     assert all(torch.isfinite(t) for t in (terms.reward, terms.kl))
-    assert agent.encoder.gru.weight_hh_l0.grad.abs().sum() > 0
+    assert agent.encoder.gru.weight_hh.grad.abs().sum() > 0
 
 
 def test_no_policy_gradient_reaches_the_encoder() -> None:
@@ -180,7 +193,7 @@ def test_no_policy_gradient_reaches_the_encoder() -> None:
     agent.policy.zero_grad()
     agent.vae_losses(trials).total(agent.cfg).backward()
     assert all(p.grad is None for p in agent.policy.parameters())
-    assert agent.encoder.gru.weight_ih_l0.grad.abs().sum() > 0
+    assert agent.encoder.gru.weight_ih.grad.abs().sum() > 0
     pol = copy.deepcopy(agent.policy.state_dict())
     agent.vae_step()
     assert all(torch.equal(pol[k], v) for k, v in agent.policy.state_dict().items())
@@ -205,7 +218,7 @@ def test_policy_inputs_at_update_reproduce_the_acting_beliefs() -> None:
     trainer.close()
     with torch.no_grad():
         mu, logvar = agent.encoder.posteriors(trials)
-        obs, latent = agent.policy_inputs(trials.obs, mu[:, :-1], logvar[:, :-1])
+        obs, latent = agent.policy_inputs(trials.obs, mu[:, :, :-1], logvar[:, :, :-1])
         mean, _, _ = agent.policy(obs, latent)
     torch.testing.assert_close(mean, trials.raw_act, atol=1e-5, rtol=1e-5)
 
@@ -239,8 +252,8 @@ def _fifo(batches: list[TrialBatch], capacity: int) -> list[dict[str, torch.Tens
     trials: list[dict[str, torch.Tensor]] = []
     slot = 0
     for batch in batches:
-        for e, n in enumerate(batch.mask.sum(1).long().tolist()):
-            trial = {f: getattr(batch, f)[e, :n] for f in TrialBuffer.FIELDS}
+        for e, n in enumerate(batch.mask[0].sum(1).long().tolist()):
+            trial = {f: getattr(batch, f)[0, e, :n] for f in TrialBuffer.FIELDS}
             if len(trials) < capacity:
                 trials.append(trial)
             else:
@@ -255,7 +268,7 @@ def test_vae_buffer_keeps_the_most_recent_trials_in_fifo_slots(capacity: int) ->
     batches = [_random_trials(seed=seed) for seed in range(3)]  # 3 trials each; capacity 2 < one batch
     batches.append(_random_trials(n=3, length=4, seed=3))  # shorter trials into longer rows
     for batch in batches:
-        buffer.add(batch, int(batch.mask.sum()))
+        buffer.add(batch)
     expected = _fifo(batches, capacity)
     assert len(buffer) == len(expected) and buffer.frames_added == 3 * (6 + 4 + 6) + 3 * 4
     for got, want in zip(_stored(buffer), expected, strict=True):
@@ -269,33 +282,34 @@ def test_vae_buffer_keeps_the_most_recent_trials_in_fifo_slots(capacity: int) ->
 def test_vae_batches_are_distinct_trials_padded_to_the_longest_stored() -> None:
     buffer = TrialBuffer(4)
     batch = _random_trials(seed=0)  # lengths 6, 4, 6
-    buffer.add(batch, 16)
+    buffer.add(batch)
     sample = buffer.sample(10, torch.Generator().manual_seed(0))
-    assert sample.num_trials == 3 and sample.obs.shape[1] == 6
-    assert sorted(sample.mask.sum(1).tolist()) == [4.0, 6.0, 6.0]
+    assert sample.num_trials == 3 and sample.obs.shape[2] == 6
+    assert sorted(sample.mask[0].sum(1).tolist()) == [4.0, 6.0, 6.0]
     order = torch.randperm(3, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(sample.rew, batch.rew[order])  # the same draws as before #10, on the device
+    torch.testing.assert_close(sample.rew[0], batch.rew[0, order])  # the same draws as before #10, on the device
     two = buffer.sample(2, torch.Generator().manual_seed(1))
-    assert two.num_trials == 2 and len(set(two.rew[:, 0].tolist())) == 2
+    assert two.num_trials == 2 and len(set(two.rew[0, :, 0].tolist())) == 2
 
 
-def test_vae_buffer_round_trips_and_loads_the_list_format_of_before() -> None:
-    batches = [_random_trials(seed=seed) for seed in range(2)]
-    buffer = TrialBuffer(5)
-    for batch in batches:
-        buffer.add(batch, 16)
-    state = copy.deepcopy(buffer.state_dict())
-    clone = TrialBuffer(5)
-    clone.load_state_dict(state)
-    old = TrialBuffer(5)
-    old.load_state_dict({"trials": _fifo(batches, 5), "next": buffer.next, "frames_added": buffer.frames_added})
-    for other in (clone, old):
+def test_vae_buffers_round_trip_alone_and_as_a_seed_axis() -> None:
+    """A buffer's state reloads into an identical buffer; the seeds' buffers stacked along a seed axis (the
+    agent's checkpoint) unstack into each seed's exact buffer, its own trial length included."""
+    buffers = [TrialBuffer(5), TrialBuffer(5)]
+    for seed in range(2):
+        buffers[0].add(_random_trials(seed=seed))
+        buffers[1].add(_random_trials(length=4, seed=10 + seed))  # shorter trials: padded when stacked
+    clones = [TrialBuffer(5), TrialBuffer(5)]
+    load_buffer_states(clones, copy.deepcopy(stack_buffer_states(buffers)))
+    lone = TrialBuffer(5)
+    lone.load_state_dict(copy.deepcopy(buffers[1].state_dict()))
+    for other, buffer in ((clones[0], buffers[0]), (clones[1], buffers[1]), (lone, buffers[1])):
         assert (len(other), other.next, other.frames_added) == (len(buffer), buffer.next, buffer.frames_added)
+        assert other.max_length == buffer.max_length
         for a, b in zip(_stored(other), _stored(buffer), strict=True):
             assert all(torch.equal(a[f], b[f]) for f in TrialBuffer.FIELDS)
-        batch = _random_trials(seed=5)
-        other.add(batch, 16)
-    assert all(torch.equal(clone.storage[f], old.storage[f]) for f in TrialBuffer.FIELDS)
+        for f in TrialBuffer.FIELDS:
+            torch.testing.assert_close(other.storage[f][: len(other)], buffer.storage[f][: len(buffer)])
 
 
 def test_contract_shapes_update_and_state_dict_round_trip() -> None:
@@ -310,7 +324,7 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
         assert any(not torch.equal(before[net][k], v) for k, v in after[net].items()), net
     clone = _trainer()[2]
     clone.load_state_dict(copy.deepcopy(agent.state_dict()))
-    assert len(clone.buffer) == len(agent.buffer)
+    assert len(clone.buffers[0]) == len(agent.buffers[0])
     obs = np.random.default_rng(3).normal(size=(4, OBS)).astype(np.float32)
     acts = []
     for a in (agent, clone):
@@ -333,8 +347,9 @@ def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
     trainer.close()
     with host_reads() as calls:
         stats = agent.learn(trials, 2, 2)
-    assert calls == []
+    # before pre-collection ends, the buffers' step counts are read once per learn to know whether it has
+    assert [c.split()[-1] for c in calls] == (["__int__"] if precollect_frames else [])
     floats = {"vae/buffer_trials"} if precollect_frames else {"vae/buffer_trials", "lr"}
     assert {k for k, v in stats.items() if isinstance(v, float)} == floats
-    assert all(v.dim() == 0 for v in stats.values() if isinstance(v, torch.Tensor))
-    assert agent.buffer.storage["obs"].device == agent.device
+    assert all(v.shape == (1,) for v in stats.values() if isinstance(v, torch.Tensor))  # one value per seed
+    assert agent.buffers[0].storage["obs"].device == agent.device

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from metacard.core.config import EncoderConfig
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim, context_features
 from metacard.core.nets import TanhGaussianPolicy
-from metacard.core.seeds import merge_modules
+from metacard.core.seeds import acting_generators, merge_modules
 from metacard.core.types import Belief, DataSpec, TransitionBatch
 
 M = TypeVar("M", bound=nn.Module)
@@ -90,9 +90,7 @@ class SetEncoderAgent:
 
     # ---- acting -------------------------------------------------------------------------------
     def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
-        self._act_rngs = [generator] if isinstance(generator, torch.Generator) else list(generator)
-        if len(self._act_rngs) != self.num_seeds or num_envs % self.num_seeds:
-            raise ValueError(f"{num_envs} slots and {len(self._act_rngs)} generators for {self.num_seeds} seeds")
+        self._act_rngs = acting_generators(generator, num_envs, self.num_seeds)
         self._slots_per_seed = num_envs // self.num_seeds
         self._context: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
         self.z = self.encoder.prior(self._slots_per_seed).sample(self._act_rngs)  # [K, E, Z]

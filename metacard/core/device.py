@@ -4,9 +4,9 @@ The contract every method follows (docs/device.md):
 - an agent's device is its training generator's (``generator.device``): networks are initialised
   on the CPU from the seeded default generator, so every device starts from the same weights, and
   then moved; every tensor an agent makes names ``device=`` explicitly;
-- ``update`` returns [K] tensors (one value per seed; ``learn``, of the one-seed on-policy agents,
-  0-dim ones), or Python floats for config constants, and never reads a value back to the host; the
-  loop sums them over an iteration and fetches once (`fetch_seed_means`);
+- ``update`` and ``learn`` return [K] tensors (one value per seed), or Python floats for config
+  constants, and never read a value back to the host; the loop sums them over an iteration and
+  fetches once (`fetch_seed_means`);
 - the precision is applied by the loop around the update (`autocast`), not by the methods.
 """
 

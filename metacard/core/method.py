@@ -35,12 +35,6 @@ class MethodSpec:
     suite_overrides: Mapping[str, Any] = field(default_factory=dict)
     """Suite options the method needs, applied before the user's (the oracle's ``observe_task``)."""
 
-    @property
-    def trains_seeds_together(self) -> bool:
-        """Whether K seeds can train as one batched agent (issue #11): the SAC family; the recurrent on-policy
-        methods have no seed axis yet and train one seed per process."""
-        return self.family == "off-policy"
-
     def build_seeds(self, cfg: Any, obs_dim: int, act_dim: int, seeds: Sequence[int], device: torch.device) -> Any:
         """One agent training ``seeds`` together (issue #11): each seed built exactly as a lone run builds it
         (weights from ``seed_torch_init(seed)``, training stream ``torch_stream(seed, "train")``), then merged
@@ -49,11 +43,7 @@ class MethodSpec:
         for seed in seeds:
             seed_torch_init(seed)
             agents.append(self.build(cfg, obs_dim, act_dim, torch_stream(seed, "train", device)))
-        if len(agents) == 1:
-            return agents[0]
-        if not self.trains_seeds_together:
-            raise ValueError(f"{self.name} trains one seed per process (no seed axis yet); got seeds {list(seeds)}")
-        return agents[0].merge_seeds(agents[1:])
+        return agents[0] if len(agents) == 1 else agents[0].merge_seeds(agents[1:])
 
 
 SAC_FAMILY_BUDGETS: Mapping[str, Mapping[str, Any]] = {

@@ -119,31 +119,32 @@ class TrialBatch:
     """The trials of one on-policy iteration, one per task slot, zero-padded to the longest.
 
     A trial is ``episodes_per_trial`` consecutive episodes on one task with the agent's
-    recurrent state carried across them. Per-step scalars are [E, L]; vectors are [E, L, *]
-    (E trials, L = longest trial length in steps).
+    recurrent state carried across them. Per-step scalars are [K, E, L]; vectors are [K, E, L, *]
+    (K seeds, docs/seeds.md; E trials per seed; L = longest trial length in steps).
     """
 
-    obs: Tensor  # [E, L, O] s_t
-    act: Tensor  # [E, L, A] the action the env executed, in [-1, 1]
-    raw_act: Tensor  # [E, L, A] the policy's Gaussian sample u_t before clipping (act = clip(u_t))
-    rew: Tensor  # [E, L] raw env reward r_t
-    next_obs: Tensor  # [E, L, O] s_{t+1} (the true last observation at an episode end, not the reset one)
-    terminated: Tensor  # [E, L] 1.0 where next_obs is a true MDP terminal state
-    episode_end: Tensor  # [E, L] 1.0 at the last step of every episode (terminated or truncated)
-    mask: Tensor  # [E, L] 1.0 on real steps, 0.0 on the padding after a trial's end
+    obs: Tensor  # [K, E, L, O] s_t
+    act: Tensor  # [K, E, L, A] the action the env executed, in [-1, 1]
+    raw_act: Tensor  # [K, E, L, A] the policy's Gaussian sample u_t before clipping (act = clip(u_t))
+    rew: Tensor  # [K, E, L] raw env reward r_t
+    next_obs: Tensor  # [K, E, L, O] s_{t+1} (the true last observation at an episode end, not the reset one)
+    terminated: Tensor  # [K, E, L] 1.0 where next_obs is a true MDP terminal state
+    episode_end: Tensor  # [K, E, L] 1.0 at the last step of every episode (terminated or truncated)
+    mask: Tensor  # [K, E, L] 1.0 on real steps, 0.0 on the padding after a trial's end
 
     @property
     def num_trials(self) -> int:
-        return self.obs.shape[0]
+        """Trials per seed."""
+        return self.obs.shape[1]
 
-    @property
-    def num_steps(self) -> int:
-        """Real env steps in the batch."""
-        return int(self.mask.sum().item())
+    def take(self, index: Tensor) -> TrialBatch:
+        """Seed k's trials ``index[k]`` ([K, n] long tensor), same layout."""
+        seed = torch.arange(index.shape[0], device=index.device)[:, None]
+        return TrialBatch(*(getattr(self, f)[seed, index] for f in self.__dataclass_fields__))
 
-    def select(self, index: Tensor) -> TrialBatch:
-        """The trials ``index`` [n] (long tensor), same layout."""
-        return TrialBatch(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+    def seed(self, k: int) -> TrialBatch:
+        """Seed k's trials alone, keeping the seed axis ([1, E, L, *])."""
+        return TrialBatch(*(getattr(self, f)[k : k + 1] for f in self.__dataclass_fields__))
 
 
 @runtime_checkable
@@ -161,4 +162,4 @@ class OnPolicyAgent(MetaAgent, Protocol):
 
     def learn(self, trials: TrialBatch, num_epochs: int, num_minibatches: int) -> dict[str, Tensor | float]:
         """PPO (and, for variBAD, VAE) updates on freshly collected trials (on ``device``); named statistics
-        as 0-dim tensors or floats, with no host sync inside (docs/device.md)."""
+        as [K] tensors (one value per seed) or floats, with no host sync inside (docs/device.md)."""

@@ -1,7 +1,8 @@
 """The seed axis (issue #11): K seeds of one configuration trained as one batched network.
 
-Every SAC-family network holds its parameters with a leading seed axis ``[K, ...]`` and every
-tensor of an update is ``[K, ...]``; K = 1 is the ordinary run, not a second code path. Seeds stay
+Every network (the SAC family's here and in `metacard.core.nets`, the recurrent PPO agents' in
+`baselines.recurrent`) holds its parameters with a leading seed axis ``[K, ...]`` and every tensor of
+an update is ``[K, ...]``; K = 1 is the ordinary run, not a second code path. Seeds stay
 independent because nothing mixes the axis:
 
 - each seed's parameters, Adam moments and target networks are its own slices (Adam and Polyak
@@ -40,10 +41,27 @@ def randn(
     return draws[0][None] if len(draws) == 1 else torch.stack(draws)
 
 
+def rand(shape: Sequence[int], generators: Generators, device: torch.device) -> Tensor:
+    """Uniform draws in [0, 1) [K, *shape], row k from seed k's generator."""
+    draws = [torch.rand(tuple(shape), generator=g, device=device) for g in generators]
+    return draws[0][None] if len(draws) == 1 else torch.stack(draws)
+
+
 def randint(high: int, shape: Sequence[int], generators: Generators, device: torch.device) -> Tensor:
     """Uniform integers in [0, high) [K, *shape], row k from seed k's generator."""
     draws = [torch.randint(0, high, tuple(shape), generator=g, device=device) for g in generators]
     return draws[0][None] if len(draws) == 1 else torch.stack(draws)
+
+
+def acting_generators(
+    generator: torch.Generator | Sequence[torch.Generator], num_envs: int, num_seeds: int
+) -> list[torch.Generator]:
+    """An agent's ``reset`` argument as one acting generator per seed (one generator: a one-seed agent), with
+    the slots split evenly between the seeds (seed-major); anything else raises ``ValueError``."""
+    gens = [generator] if isinstance(generator, torch.Generator) else list(generator)
+    if len(gens) != num_seeds or num_envs % num_seeds:
+        raise ValueError(f"{num_envs} slots and {len(gens)} generators for {num_seeds} seeds")
+    return gens
 
 
 def merge_modules(modules: Sequence[nn.Module]) -> nn.Module:

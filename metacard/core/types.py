@@ -1,7 +1,7 @@
 """Batch types shared by every method and the harness.
 
 Shape symbols, used throughout the project:
-    K  seeds trained together (the leading axis of every SAC-family tensor; `metacard.core.seeds`)
+    K  seeds trained together (the leading axis of every tensor of an update; `metacard.core.seeds`)
     T  tasks in a meta-batch            N  context transitions per task
     B  RL transitions per task          E  environments (task slots) in flight
     O  observation dim   A  action dim  Z  latent dim   D  successor-feature dim

@@ -5,10 +5,13 @@
     python bench/seed_batch.py --device cuda --budgets paper
     python bench/seed_batch.py --quick                            # a few steps each: a check, not a figure
     python bench/seed_batch.py --budgets --whole-run-iterations 3  # only the whole-run figures
+    python bench/seed_batch.py --methods rl2 varibad --seeds 1 3     # the recurrent PPO agents' learn
 
 Each method is built as a run builds it (``resolve(method, env, budget=...)``), for seeds 0..K-1 in
 one agent (`MethodSpec.build_seeds`), and ``agent.update`` is timed on random batches of the
-budget's shapes with a different batch per seed. The K values of one (method, budget) are timed in
+budget's shapes with a different batch per seed; for RL² and variBAD one call is ``agent.learn`` (all PPO
+epochs and VAE steps of an iteration) on random trials of the schedule's shapes (tasks × one trial of
+``episodes_per_trial`` episodes). The K values of one (method, budget) are timed in
 interleaved rounds, so a load change on a shared machine hits all alike. Columns: ``calls/s``
 (batched updates per second), ``seed-steps/s`` (K × calls/s: one seed's gradient steps per second),
 ``cost vs K=1`` (time per call over the one-seed agent's; ≤ 2 for K = 3 is the issue's CPU target at
@@ -42,6 +45,7 @@ from harness.registry import get_method
 from harness.suites import make_suite
 from harness.trainer import make_trainer
 from metacard.core.device import autocast, configure_matmul, resolve_device
+from metacard.core.protocols import TrialBatch
 from metacard.core.seeding import torch_stream
 from metacard.core.types import TrainBatch, TransitionBatch
 
@@ -66,6 +70,25 @@ def seed_batches(spec, num_seeds: int, obs_dim: int, act_dim: int, device: torch
     return [TrainBatch.stack([one() for _ in range(num_seeds)]) for _ in range(2)]
 
 
+def seed_trials(cfg, num_seeds: int, obs_dim: int, act_dim: int, device: torch.device) -> list[TrialBatch]:
+    """Two [K, E, L] trial batches (used in turn) of the on-policy schedule's shapes, random per seed."""
+    gen = torch_stream(0, "seed_trials", device)
+    sch = cfg.schedule
+    e, length = sch.num_tasks, sch.episodes_per_trial * cfg.horizon
+
+    def one() -> TrialBatch:
+        def r(*shape: int) -> torch.Tensor:
+            return torch.randn(num_seeds, e, length, *shape, generator=gen, device=device)
+
+        raw = r(act_dim)
+        episode_end = torch.zeros(num_seeds, e, length, device=device)
+        episode_end[..., cfg.horizon - 1 :: cfg.horizon] = 1.0
+        zeros = torch.zeros(num_seeds, e, length, device=device)
+        return TrialBatch(r(obs_dim), raw.clamp(-1, 1), raw, r(), r(obs_dim), zeros, episode_end, zeros + 1.0)
+
+    return [one(), one()]
+
+
 def sweep(
     method: str, env: str, budget: str, ks: list[int], dims: DimsCache, device: torch.device, precision: str, args
 ) -> dict[int, Timer]:
@@ -74,12 +97,19 @@ def sweep(
     obs_dim, act_dim = dims(env, cfg.suite)
     spec = get_method(method)
     agents = {k: spec.build_seeds(cfg.algo, obs_dim, act_dim, range(k), device) for k in ks}
-    batches = {k: seed_batches(agents[k].data_spec, k, obs_dim, act_dim, device) for k in ks}
-    steps = args.steps or (4 if args.quick else 100 if budget == "smoke" else 20)
+    on_policy = spec.family == "on-policy"
+    if on_policy:
+        batches = {k: seed_trials(cfg, k, obs_dim, act_dim, device) for k in ks}
+    else:
+        batches = {k: seed_batches(agents[k].data_spec, k, obs_dim, act_dim, device) for k in ks}
+    steps = args.steps or (4 if args.quick else 100 if budget == "smoke" and not on_policy else 8)
     rounds, warmup = (1, 1) if args.quick else (4, 3)
+    sch = cfg.schedule
 
     def step_of(k: int):
         def step(i: int) -> object:
+            if on_policy:
+                return agents[k].learn(batches[k][i % 2], sch.num_epochs, sch.num_minibatches)
             with autocast(device, precision):
                 return agents[k].update(batches[k][i % 2])
 
@@ -129,7 +159,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU")
-    parser.add_argument("--steps", type=int, default=None, help="timed calls per K (default 100 smoke, 20 otherwise)")
+    parser.add_argument(
+        "--steps", type=int, default=None, help="timed calls per K (default 100 smoke, 20 otherwise; on-policy 8)"
+    )
     parser.add_argument("--quick", action="store_true", help="a few steps each (a check that runs, not a figure)")
     parser.add_argument(
         "--whole-run-iterations", type=int, default=2, help="smoke iterations timed per K in whole runs (0: none)"

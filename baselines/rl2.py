@@ -43,7 +43,7 @@ from metacard.core.config import check
 from metacard.core.device import restore_generators
 from metacard.core.method import MethodSpec
 from metacard.core.protocols import NO_REPLAY, TrialBatch
-from metacard.core.seeds import acting_generators, merge_modules
+from metacard.core.seeds import acting_generators, merge_modules, slots_by_seed
 from metacard.core.types import TrainBatch, TransitionBatch
 
 
@@ -198,17 +198,15 @@ class RL2Agent:
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the state of ``slots`` by the GRU state after reading ``context`` [n, N, *] as one episode,
         each slot with its seed's networks."""
-        e = self.h.shape[1]
-        seed_of = np.asarray(slots) // e
-        for k in (int(k) for k in np.unique(seed_of)):
-            mine = torch.as_tensor(np.flatnonzero(seed_of == k), device=self.device)
+        for k, positions, seed_rows in slots_by_seed(slots, self.h.shape[1]):
+            mine = self._slots(positions)
             obs, act, rew = (x[mine][None] for x in (context.obs, context.act, context.rew))  # [1, n, N, *]
             with torch.no_grad():
                 prev_act = F.pad(act[:, :, :-1], (0, 0, 1, 0))
                 prev_rew = F.pad(rew[:, :, :-1], (0, 0, 1, 0))
                 x = self.net.inputs(self._norm_obs(obs, k), torch.zeros_like(rew), prev_act, prev_rew, k)
                 h_last = self.net.gru.unroll(x, seed=k)[1][0]
-            rows = self._slots(np.asarray(slots)[seed_of == k] % e)
+            rows = self._slots(seed_rows)
             self.h[k, rows] = h_last
             self.prev_act[k, rows] = act[0, :, -1]
             self.prev_rew[k, rows] = rew[0, :, -1]

@@ -48,7 +48,7 @@ from metacard.core.device import restore_generators
 from metacard.core.method import MethodSpec, TaskChanges
 from metacard.core.nets import MLP
 from metacard.core.protocols import NO_REPLAY, TrialBatch
-from metacard.core.seeds import acting_generators, merge_modules
+from metacard.core.seeds import acting_generators, merge_modules, slots_by_seed
 from metacard.core.types import TrainBatch, TransitionBatch
 
 
@@ -547,15 +547,13 @@ class VariBADAgent:
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the belief of ``slots`` by the posterior after encoding ``context`` [n, N, *] from the prior,
         each slot with its seed's encoder."""
-        e = self.h.shape[1]
-        seed_of = np.asarray(slots) // e
-        for k in (int(k) for k in np.unique(seed_of)):
-            mine = torch.as_tensor(np.flatnonzero(seed_of == k), device=self.device)
+        for k, positions, rows in slots_by_seed(slots, self.h.shape[1]):
+            mine = self._slots(positions)
             act, next_obs, rew = (x[mine][None] for x in (context.act, context.next_obs, context.rew))
             with torch.no_grad():
                 x = self.encoder.inputs(act, next_obs, rew, torch.zeros_like(rew), k)
-                self.h[k, self._slots(np.asarray(slots)[seed_of == k] % e)] = self.encoder.unroll(x, seed=k)[0, :, -1]
-            self.new_episode.view(-1, 1)[self._slots(np.asarray(slots)[seed_of == k])] = 1.0
+                self.h[k, self._slots(rows)] = self.encoder.unroll(x, seed=k)[0, :, -1]
+        self.new_episode.view(-1, 1)[self._slots(slots)] = 1.0
         with torch.no_grad():
             self.mu, self.logvar = self.encoder.posterior(self.h)
 

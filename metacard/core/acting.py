@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from metacard.core.config import EncoderConfig
 from metacard.core.encoders import ProductOfGaussiansEncoder, context_dim, context_features
 from metacard.core.nets import TanhGaussianPolicy
-from metacard.core.seeds import acting_generators, merge_modules
+from metacard.core.seeds import acting_generators, merge_modules, slots_by_seed
 from metacard.core.types import Belief, DataSpec, TransitionBatch
 
 M = TypeVar("M", bound=nn.Module)
@@ -139,13 +139,10 @@ class SetEncoderAgent:
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         features = context_features(context, self.use_next_obs)  # [S, N, C]
-        seed_of = np.asarray(slots) // self._slots_per_seed
         with torch.no_grad():
-            for k in np.unique(seed_of):
-                mine = np.flatnonzero(seed_of == k)
-                belief = self.encoder.infer(features[torch.as_tensor(mine, device=self.device)][None], seed=int(k))
-                rows = torch.as_tensor(np.asarray(slots)[mine] % self._slots_per_seed, device=self.device)
-                self.z[int(k), rows] = belief.sample([self._act_rngs[int(k)]])[0]
+            for k, mine, rows in slots_by_seed(slots, self._slots_per_seed):
+                belief = self.encoder.infer(features[torch.as_tensor(mine, device=self.device)][None], seed=k)
+                self.z[k, torch.as_tensor(rows, device=self.device)] = belief.sample([self._act_rngs[k]])[0]
 
     def belief_mean(self) -> np.ndarray:
         return torch.cat([self._online_belief(s).mean[0] for s in range(len(self._context))]).cpu().numpy()

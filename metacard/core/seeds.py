@@ -17,9 +17,10 @@ it, merged with `merge_seeds`: seed k starts from the weights it would have alon
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -62,6 +63,16 @@ def acting_generators(
     if len(gens) != num_seeds or num_envs % num_seeds:
         raise ValueError(f"{num_envs} slots and {len(gens)} generators for {num_seeds} seeds")
     return gens
+
+
+def slots_by_seed(slots: np.ndarray, slots_per_seed: int) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Seed-major ``slots`` grouped by seed, in seed order: (seed k, positions of its slots in ``slots``,
+    their rows within seed k)."""
+    slots = np.asarray(slots, np.int64)
+    seed_of = slots // slots_per_seed
+    for k in np.unique(seed_of):
+        mine = np.flatnonzero(seed_of == k)
+        yield int(k), mine, slots[mine] % slots_per_seed
 
 
 def merge_modules(modules: Sequence[nn.Module]) -> nn.Module:

@@ -338,7 +338,10 @@ def test_running_run_without_checkpoint_or_live_lock_is_marked_killed(mlflow_uri
     assert [s for s, _ in status.values()] == ["FINISHED"]
 
 
-# ---- 6. one line and exit 2, quickly --------------------------------------------------------
+# ---- 6. one line and exit 2, without retrying ----------------------------------------------
+# "Quickly" is asserted as behaviour, not wall time: the refusal comes from the harness's own check
+# before MLflow touches the store, and a broken server is asked once, not through MLflow's retry loop
+# (minutes of backoff). The pytest timeouts only guard against a hang.
 
 
 def _read_only_cmd(folder: Path, cmd: list[str]) -> list[str]:
@@ -357,20 +360,20 @@ def _read_only_cmd(folder: Path, cmd: list[str]) -> list[str]:
 
 
 @pytest.mark.timeout(120)
-def test_read_only_store_is_one_line_within_15_s(tmp_path: Path, _mlflow_template: Path) -> None:
+def test_read_only_store_is_refused_in_one_line_before_mlflow_opens_it(tmp_path: Path, _mlflow_template: Path) -> None:
     store = tmp_path / "store"
     store.mkdir()
     shutil.copy(_mlflow_template, store / "mlflow.db")
     argv = _argv(f"sqlite:///{store / 'mlflow.db'}", tmp_path / "ck")
     cmd = _read_only_cmd(store, [sys.executable, "-m", "harness.cli", *argv])
-    start = time.monotonic()
+    before = (store / "mlflow.db").read_bytes()
     out = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=100)
-    elapsed = time.monotonic() - start
     store.chmod(0o755)
     assert out.returncode == 2, out.stderr[-2000:]
     assert out.stderr.strip().count("\n") == 0, out.stderr
     assert out.stderr.startswith(f"harness: error: folder of the SQLite tracking store is not writable: {store}")
-    assert elapsed < 15
+    assert sorted(p.name for p in store.iterdir()) == ["mlflow.db"]  # no journal: SQLite never opened it
+    assert (store / "mlflow.db").read_bytes() == before
 
 
 def _full_folder_cmd(folder: Path, cmd: list[str]) -> list[str]:
@@ -403,9 +406,14 @@ def test_unwritable_checkpoint_folder_is_one_line(mlflow_uri: str, tmp_path: Pat
 
 
 class _HealthyButBroken(BaseHTTPRequestHandler):
-    """A server whose /health answers while its REST API fails (a proxy in front of a dead backend)."""
+    """A server whose /health answers while its REST API fails (a proxy in front of a dead backend).
+    ``api_requests`` counts the REST calls it answered 503."""
+
+    api_requests = 0
 
     def do_GET(self) -> None:
+        if self.path != "/health":
+            type(self).api_requests += 1
         self.send_response(200 if self.path == "/health" else 503)
         self.end_headers()
         self.wfile.write(b"OK" if self.path == "/health" else b"Service Unavailable")
@@ -416,20 +424,20 @@ class _HealthyButBroken(BaseHTTPRequestHandler):
         pass
 
 
-def test_server_answering_503_on_its_api_is_one_line_within_15_s(
+@pytest.mark.timeout(120)
+def test_server_answering_503_on_its_api_is_one_line_without_retries(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
+    _HealthyButBroken.api_requests = 0
     server = ThreadingHTTPServer(("127.0.0.1", 0), _HealthyButBroken)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     uri = f"http://127.0.0.1:{server.server_address[1]}"
     try:
-        start = time.monotonic()
         err = _err(capsys, _argv(uri, tmp_path / "ck"))
-        elapsed = time.monotonic() - start
     finally:
         server.shutdown()
     assert err == f"harness: error: MLflow tracking server at {uri} answered HTTP 503 on its REST API"
-    assert elapsed < 15
+    assert _HealthyButBroken.api_requests == 1  # one probe; MLflow's retry loop would ask again and again
 
 
 @pytest.mark.parametrize(

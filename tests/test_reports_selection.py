@@ -97,6 +97,9 @@ def test_readme_reports_command_works_on_a_store_built_by_following_the_readme(
     assert not (tmp_path / "mlruns").exists()
     tune_runs = client.search_runs([client.get_experiment_by_name("metacard-tune").experiment_id])
     assert {r.data.tags.get("kind") for r in tune_runs if r.data.tags.get("tune_role") != "study"} == {"trial"}
+    assert {(r.data.tags.get("method"), r.data.tags.get("budget")) for r in tune_runs} == {
+        ("metacard", "smoke")
+    }  # tune's default method
 
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     command = next(line for line in readme.splitlines() if line.startswith("python -m reports table"))

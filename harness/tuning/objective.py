@@ -79,7 +79,12 @@ class Objective:
         from harness.run import RunOptions, run_seeds
 
         params = {n: trial.suggest_float(n, r.low, r.high, log=r.log) for n, r in self.spec.searched.items()}
-        common = {"optuna_study_name": trial.study.study_name, "optuna_trial_number": str(trial.number)}
+        common = {
+            "optuna_study_name": trial.study.study_name,
+            "optuna_trial_number": str(trial.number),
+            "method": self.spec.method,  # the study's and each run's tags too: filter any role by method
+            "budget": self.spec.budget,
+        }
         roles = {"mlflow.parentRunId": self.parent_id, "tune_role": "trial", "kind": "trial", "optuna_state": "RUNNING"}
         trial_run = create_run(self.client, self.experiment_id, f"trial-{trial.number}", {**roles, **common})
         trial.set_user_attr("mlflow_run_id", trial_run)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -504,8 +505,23 @@ def algo_overrides_for(
     if budget == "paper":
         return _section(paper_values(method, family, kind, env, horizon), "algo.")
     if family == "off-policy":
-        return sac_family_small_overrides(kind)
+        sizes = TOY_SMALL_SIZES if (kind, budget) == ("toy", "small") else {}
+        return {**sac_family_small_overrides(kind), **sizes}
     return {}
+
+
+TOY_SMALL_SIZES: Mapping[str, Any] = {
+    "net.hidden": (64, 64),
+    "encoder.hidden": (64, 64),
+    "data.batch_size": 64,
+    "net.lr": 1e-3,
+}
+"""SAC-family sizes of the toys at ``small``: 2 × 64 networks, 8 tasks × 64 transitions, lr 1e-3.
+
+The toys are 2-D point robots and a bandit; at the shared small sizes (2 × 256, 8 × 128) a 60-iteration
+run cost 2.5–3 h for three seeds on this CPU, which left the toy ablations unaffordable. These sizes are
+the learning tests' (PEARL and MetaCARD adapt on both point robots with them, docs/methods/metacard.md)
+and make a step ~4× cheaper (docs/budgets.md, "Toys")."""
 
 
 def sac_family_small_overrides(kind: SuiteKind) -> dict[str, Any]:

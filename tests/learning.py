@@ -23,15 +23,12 @@ from harness.trainer import make_trainer
 from metacard.core.seeding import numpy_stream, torch_stream
 
 TOY_LEARNING = {
-    "algo.net.hidden": "64,64",
-    "algo.encoder.hidden": "64,64",
-    "algo.data.batch_size": 64,
-    "algo.net.lr": 1e-3,
     "schedule.num_iterations": 40,
     "schedule.num_train_steps_per_itr": 250,
     "schedule.eval_every": 1000,
 }
-"""A budget that fits a learning test in a few CPU minutes (SAC-family methods)."""
+"""The toys' small budget (its sizes: harness.budgets.TOY_SMALL_SIZES) shortened to fit a learning test in
+a few CPU minutes (SAC-family methods)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -110,6 +110,19 @@ def test_ml1_paper_budget_is_metacures_setup() -> None:
     assert (small.suite.ml1_reward, small.suite.ml1_reward_version) == ("dense", "v2")
 
 
+@pytest.mark.parametrize("method", ["pearl", "metacard", "sfc", "ccm", "sac", "oracle"])
+def test_the_toys_take_their_own_small_sizes_and_only_at_small(method: str) -> None:
+    def sizes(env: str, budget: str) -> tuple[object, ...]:
+        a = resolve(method, env, budget=budget).algo
+        return a.net.hidden, a.encoder.hidden, a.data.meta_batch, a.data.batch_size, a.net.lr
+
+    toy = ((64, 64), (64, 64), 8, 64, 1e-3)  # harness.budgets.TOY_SMALL_SIZES
+    assert sizes("point-robot", "small") == sizes("point-robot-wind", "small") == toy
+    assert sizes("door-close", "small") == ((256, 256), (128, 128), 8, 32, 3e-4)
+    assert sizes("point-robot", "smoke") == ((32, 32), (32, 32), 4, 32, 3e-4)
+    assert resolve(method, "point-robot", budget="small").algo.sac.reward_scale == 10.0
+
+
 def test_paper_protocol_repeats_follow_the_references() -> None:
     trials = {e: resolve("rl2", e, budget="paper").protocol.num_trials for e in TABLE_ENVS}
     assert trials == {"door-close": 1, "half-cheetah-dir": 4, "ant-goal": 1, "walker-rand-params": 2}

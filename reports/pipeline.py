@@ -19,6 +19,7 @@ from tempfile import TemporaryDirectory
 import numpy as np
 import pandas as pd
 
+from reports.ablation import ablation_envs, build_ablation
 from reports.collect import download_artifact, filter_runs, load_curves, load_runs, resolve_duplicates
 from reports.errors import ReportInputError
 from reports.labels import (
@@ -120,7 +121,8 @@ def render_all(
     env of a return-scored suite: returns of different envs are not comparable);
     ``curves_<suite>.{pdf,png}`` per suite (``curves_ml1``, ``curves_mujoco``, ...);
     ``ablation.{pdf,png}`` when MetaCARD has runs of its default and another variant on one
-    env (``_ablation_variants``); and
+    env (``_ablation_variants``), with ``ablation.md``, each variant's difference from the default
+    and its bootstrap interval (``reports.ablation``); and
     ``captions.md``, one caption per figure.
 
     ``envs`` also fixes the column order. ``reps``/``seed``: bootstrap resamples and seed.
@@ -151,6 +153,12 @@ def render_all(
             sections.append(f"## {title}\n\n{to_markdown(aggregate)}")
     if sections:
         written["aggregate.md"] = _write(out_dir / "aggregate.md", "\n".join(sections))
+    method, _ = ABLATION
+    varied = ablation_envs(runs, method)
+    if varied:
+        order = [env for env in envs if env in varied] if envs else varied
+        table = build_ablation(runs, method, order, reps=reps, seed=seed)
+        written["ablation.md"] = _write(out_dir / "ablation.md", to_markdown(table))
     curves = load_curves(tracking_uri, runs=runs)
     captions = []
     for suite in ordered(curves["suite"], suites):

@@ -124,6 +124,21 @@ def probability_of_improvement_ci(
     return _percentile_interval(estimates, alpha)
 
 
+def difference_of_means_ci(
+    x: ArrayLike, y: ArrayLike, reps: int = 2000, alpha: float = 0.05, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile (1 - alpha) interval of ``mean(y) - mean(x)`` for two independent arms x [Rx]
+    and y [Ry] (seeds of two variants): each arm resampled with replacement within itself, x's
+    draws first, from one ``default_rng(seed)``. Returns (low, high)."""
+    xs, ys = (np.asarray(a, dtype=float).ravel() for a in (x, y))
+    if xs.size == 0 or ys.size == 0:
+        raise ValueError(f"difference_of_means_ci needs both arms non-empty, got {xs.size} and {ys.size} values")
+    rng = np.random.default_rng(seed)
+    x_means = xs[rng.integers(0, xs.size, size=(reps, xs.size))].mean(axis=1)  # [reps]
+    y_means = ys[rng.integers(0, ys.size, size=(reps, ys.size))].mean(axis=1)
+    return _percentile_interval(y_means - x_means, alpha)
+
+
 def require_unique_cells(frame: pd.DataFrame) -> None:
     """Raise ``ReportInputError`` if a (method, variant, env, seed) cell holds several runs,
     e.g. two budgets or two studies in one frame."""

@@ -22,12 +22,13 @@ import pytest
 from mlflow import MlflowClient
 from mlflow.entities import Metric
 
+from reports.ablation import ablation_envs, build_ablation
 from reports.cli import main
 from reports.collect import load_curves, load_runs
 from reports.errors import ReportInputError
 from reports.pipeline import render_all
 from reports.render import MISSING, to_html, to_latex, to_markdown
-from reports.stats import score_matrix
+from reports.stats import difference_of_means_ci, score_matrix
 from reports.tables import build_aggregate, build_table1
 
 GOLDEN_DIR = Path(__file__).parent / "fixtures" / "reports"
@@ -246,15 +247,46 @@ def test_aggregate_iqm_and_probability_of_improvement(runs) -> None:
         build_aggregate(two_envs)
 
 
+def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_interval(runs) -> None:
+    assert ablation_envs(runs, "metacard") == ["door-close", "button-press"]  # cheetah: no variant ran
+    assert ablation_envs(runs, "pearl") == []
+    table = build_ablation(runs, "metacard", reps=500)
+    assert table.groups == ("Door-Close", "Button-Press") and table.subcolumns == ("Train", "Test")
+    default, no_lcard = table.rows
+    assert (default.label, no_lcard.label) == ("MetaCARD", "MetaCARD (w/o L_CARD)")
+    # Door-close train 90/100/80 (SE 10/sqrt 3), test 100 x 3; button-press test 40/60/50.
+    assert [c.text for c in default.cells] == ["90.00 ± 5.77", "100.00 ± 0.00", "60.00 ± 5.77", "50.00 ± 5.77"]
+    # no-lcard: door-close train 60/70/80 (-20), test 50/50/80 (-40); button-press 20 x 3 (-40), 10/20/30 (-30).
+    assert [c.value for c in no_lcard.cells] == pytest.approx([-20.0, -40.0, -40.0, -30.0])
+    assert no_lcard.cells[1].text.startswith("-40.00 [")
+    low, high = (float(v) for v in no_lcard.cells[1].text.split("[")[1].rstrip("]").split(", "))
+    assert -50.0 <= low <= -40.0 <= high <= -20.0  # the default arm is constant: the no-lcard means span 50..80
+    assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3.",)
+
+
+def test_difference_of_means_interval_is_exact_for_constant_arms_and_moves_with_a_shift() -> None:
+    assert difference_of_means_ci([1.0, 1.0], [3.0, 3.0, 3.0]) == (2.0, 2.0)
+    x, y = [0.0, 1.0, 5.0], [2.0, 2.5, 9.0, 4.0]
+    low, high = difference_of_means_ci(x, y, reps=400, seed=3)
+    shifted = difference_of_means_ci(x, [v + 10.0 for v in y], reps=400, seed=3)
+    assert shifted == pytest.approx((low + 10.0, high + 10.0))
+    assert low < np.mean(y) - np.mean(x) < high
+    with pytest.raises(ValueError, match="both arms non-empty"):
+        difference_of_means_ci([], [1.0])
+
+
 def test_render_all_writes_tables_and_figures(store: str, tmp_path: Path) -> None:
     written = render_all(store, tmp_path / "out", [EXPERIMENT], budget="small", reps=200)
     figures = {f"{stem}.{ext}" for stem in ("curves_ml1", "curves_mujoco", "ablation") for ext in ("pdf", "png")}
-    assert set(written) == {"table1.md", "table1.tex", "table1.html", "aggregate.md", "captions.md"} | figures
+    tables = {"table1.md", "table1.tex", "table1.html", "aggregate.md", "ablation.md", "captions.md"}
+    assert set(written) == tables | figures
     assert written["table1.md"].read_text(encoding="utf-8") == GOLDEN.read_text(encoding="utf-8")
     for name in figures:
         assert written[name].read_bytes().startswith(b"%PDF" if name.endswith(".pdf") else b"\x89PNG")
     aggregate = written["aggregate.md"].read_text(encoding="utf-8")
     assert "## Meta-World ML1" in aggregate and "## Half-Cheetah-Dir" in aggregate  # returns: one env at a time
+    ablation = written["ablation.md"].read_text(encoding="utf-8")
+    assert "variant − default" in ablation and "-40.00 [" in ablation.replace("−", "-")
     captions = written["captions.md"].read_text(encoding="utf-8")
     assert "- `curves_ml1`: " in captions and "mean over 3 seeds; bands: 95 % Student-t CI" in captions
 

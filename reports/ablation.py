@@ -1,0 +1,105 @@
+"""The ablation table beside Fig. 7: each variant of one method against its default, per env.
+
+Rows are the method's variants, the default first; per env a Train and a Test column. The default's
+cell is its final score (mean ± SE over seeds), every other variant's the difference of means
+``variant − default`` with a percentile bootstrap interval over seeds (each arm resampled within
+itself, ``stats.difference_of_means_ci``), so a reader sees at once whether a component's effect is
+distinguishable from seed noise. Input: a ``collect.load_runs`` frame filtered to one budget/study.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from reports.collect import metric_key
+from reports.labels import DEFAULT_VARIANT, PAPER_ENV_ORDER, SPLITS, env_label, method_label, ordered, ordered_rows
+from reports.render import MISSING, Cell, Row, Table
+from reports.stats import difference_of_means_ci, require_unique_cells
+from reports.tables import SUBCOLUMNS, cell_text, env_scores, summarise_final
+
+__all__ = ["ablation_envs", "build_ablation"]
+
+
+def ablation_envs(frame: pd.DataFrame, method: str) -> list[str]:
+    """Envs where ``method`` has runs of its default and of at least one other variant, in the
+    paper's order (others after, sorted)."""
+    runs = frame[frame["method"] == method]
+    varied = [
+        env
+        for env, group in runs.groupby("env")
+        if DEFAULT_VARIANT in set(group["variant"]) and group["variant"].nunique() > 1
+    ]
+    return ordered(varied, PAPER_ENV_ORDER)
+
+
+def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, key: str, scale: float) -> np.ndarray:
+    rows = frame[(frame["method"] == method) & (frame["variant"] == variant) & (frame["env"] == env)]
+    return rows[key].dropna().to_numpy(dtype=float) * scale  # [seeds]
+
+
+def build_ablation(
+    frame: pd.DataFrame,
+    method: str = "metacard",
+    envs: Sequence[str] | None = None,
+    reps: int = 2000,
+    alpha: float = 0.05,
+    seed: int = 0,
+    decimals: int = 2,
+) -> Table:
+    """The ablation table of ``method`` on ``envs`` (default: ``ablation_envs``).
+
+    A variant without runs on an env, or a split no run of an arm logged, shows ``MISSING``."""
+    require_unique_cells(frame)
+    envs = ablation_envs(frame, method) if envs is None else list(envs)
+    frame = frame[(frame["method"] == method) & frame["env"].isin(envs)]
+    specs = env_scores(frame, envs)
+    variants = [variant for _, variant in ordered_rows(zip(frame["method"], frame["variant"], strict=True))]
+    summary = summarise_final(frame, envs).set_index(["variant", "env", "split"])
+    seeds: dict[str, set[int]] = {}
+    columns: list[list[Cell]] = []
+    for env in envs:
+        for split in SPLITS:
+            key, scale = metric_key(split, specs[env].metric), specs[env].scale
+            default = _arm(frame, method, DEFAULT_VARIANT, env, key, scale)
+            column = []
+            for variant in variants:
+                arm = _arm(frame, method, variant, env, key, scale)
+                if arm.size:
+                    seeds.setdefault(variant, set()).add(arm.size)
+                if variant == DEFAULT_VARIANT and arm.size:
+                    mean, se = summary.loc[(variant, env, split), ["mean", "se"]]
+                    column.append(Cell(cell_text(mean, se, arm.size, decimals), float(mean)))
+                elif arm.size and default.size:
+                    delta = float(arm.mean() - default.mean())
+                    low, high = difference_of_means_ci(default, arm, reps, alpha, seed)
+                    text = f"{delta:+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}]"
+                    column.append(Cell(text, delta))
+                else:
+                    column.append(Cell(MISSING))
+            columns.append(column)
+    rows = tuple(
+        Row(method_label(method, variant), tuple(column[r] for column in columns)) for r, variant in enumerate(variants)
+    )
+    units = sorted({specs[env].unit for env in envs})
+    confidence = f"{100 * (1 - alpha):g}%"
+    caption = (
+        f"Ablation of {method_label(method)}: final meta-test {' / '.join(units)} of the default "
+        f"(mean ± SE over seeds), and for each variant the difference of means variant − default with a "
+        f"{confidence} percentile bootstrap interval (seeds resampled within each arm, {reps} resamples, "
+        f"seed {seed}); an interval that excludes 0 is an effect seed noise does not explain; {MISSING}: no run."
+    )
+    counts = "; ".join(
+        f"{method_label(method, v)}: {'/'.join(str(n) for n in sorted(seeds[v]))}" for v in variants if v in seeds
+    )
+    return Table(
+        caption=caption,
+        label=f"tab:ablation-{method}",
+        row_header="Variant",
+        groups=tuple(env_label(env) for env in envs),
+        subcolumns=SUBCOLUMNS,
+        rows=rows,
+        notes=(f"Seeds per arm: {counts}.",) if counts else (),
+    )

@@ -4,12 +4,16 @@ Rows are the method's variants, the default first; per env a Train and a Test co
 cell is its final score (mean ± SE over seeds), every other variant's the difference of means
 ``variant − default`` with a percentile bootstrap interval over seeds (each arm resampled within
 itself, ``stats.difference_of_means_ci``), so a reader sees at once whether a component's effect is
-distinguishable from seed noise. Input: a ``collect.load_runs`` frame filtered to one budget/study.
+distinguishable from seed noise. ``score="gain"`` tabulates the adaptation gain instead: the scored
+episode's return minus the first (prior-belief) episode's, which moves when inference changes the
+behaviour even where the final score barely does. Input: a ``collect.load_runs`` frame filtered to
+one budget/study.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -17,8 +21,8 @@ import pandas as pd
 from reports.collect import metric_key
 from reports.labels import DEFAULT_VARIANT, PAPER_ENV_ORDER, SPLITS, env_label, method_label, ordered, ordered_rows
 from reports.render import MISSING, Cell, Row, Table
-from reports.stats import difference_of_means_ci, require_unique_cells
-from reports.tables import SUBCOLUMNS, cell_text, env_scores, summarise_final
+from reports.stats import difference_of_means_ci, mean_and_se, require_unique_cells
+from reports.tables import SUBCOLUMNS, cell_text, env_scores
 
 __all__ = ["ablation_envs", "build_ablation"]
 
@@ -35,9 +39,20 @@ def ablation_envs(frame: pd.DataFrame, method: str) -> list[str]:
     return ordered(varied, PAPER_ENV_ORDER)
 
 
-def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, key: str, scale: float) -> np.ndarray:
+Score = Literal["final", "gain"]
+GAIN_UNIT = "adaptation gain (scored − first-episode return)"
+
+
+def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, split: str, score: Score) -> np.ndarray:
+    """One variant's per-seed values [seeds] on ``env``: its final score (display-scaled) or its gain."""
     rows = frame[(frame["method"] == method) & (frame["variant"] == variant) & (frame["env"] == env)]
-    return rows[key].dropna().to_numpy(dtype=float) * scale  # [seeds]
+    if score == "gain":
+        gain = rows[metric_key(split, "return")] - rows[metric_key(split, "return_episode_1")]
+        return gain.dropna().to_numpy(dtype=float)
+    if rows.empty:
+        return np.empty(0)
+    spec = env_scores(rows, [env])[env]
+    return rows[metric_key(split, spec.metric)].dropna().to_numpy(dtype=float) * spec.scale
 
 
 def build_ablation(
@@ -48,8 +63,9 @@ def build_ablation(
     alpha: float = 0.05,
     seed: int = 0,
     decimals: int = 2,
+    score: Score = "final",
 ) -> Table:
-    """The ablation table of ``method`` on ``envs`` (default: ``ablation_envs``).
+    """The ablation table of ``method`` on ``envs`` (default: ``ablation_envs``) for ``score``.
 
     A variant without runs on an env, or a split no run of an arm logged, shows ``MISSING``."""
     require_unique_cells(frame)
@@ -57,21 +73,19 @@ def build_ablation(
     frame = frame[(frame["method"] == method) & frame["env"].isin(envs)]
     specs = env_scores(frame, envs)
     variants = [variant for _, variant in ordered_rows(zip(frame["method"], frame["variant"], strict=True))]
-    summary = summarise_final(frame, envs).set_index(["variant", "env", "split"])
     seeds: dict[str, set[int]] = {}
     columns: list[list[Cell]] = []
     for env in envs:
         for split in SPLITS:
-            key, scale = metric_key(split, specs[env].metric), specs[env].scale
-            default = _arm(frame, method, DEFAULT_VARIANT, env, key, scale)
+            default = _arm(frame, method, DEFAULT_VARIANT, env, split, score)
             column = []
             for variant in variants:
-                arm = _arm(frame, method, variant, env, key, scale)
+                arm = _arm(frame, method, variant, env, split, score)
                 if arm.size:
                     seeds.setdefault(variant, set()).add(arm.size)
                 if variant == DEFAULT_VARIANT and arm.size:
-                    mean, se = summary.loc[(variant, env, split), ["mean", "se"]]
-                    column.append(Cell(cell_text(mean, se, arm.size, decimals), float(mean)))
+                    mean, se = mean_and_se(arm)
+                    column.append(Cell(cell_text(mean, se, arm.size, decimals), mean))
                 elif arm.size and default.size:
                     delta = float(arm.mean() - default.mean())
                     low, high = difference_of_means_ci(default, arm, reps, alpha, seed)
@@ -83,10 +97,10 @@ def build_ablation(
     rows = tuple(
         Row(method_label(method, variant), tuple(column[r] for column in columns)) for r, variant in enumerate(variants)
     )
-    units = sorted({specs[env].unit for env in envs})
+    units = [GAIN_UNIT] if score == "gain" else sorted({specs[env].unit for env in envs})
     confidence = f"{100 * (1 - alpha):g}%"
     caption = (
-        f"Ablation of {method_label(method)}: final meta-test {' / '.join(units)} of the default "
+        f"Ablation of {method_label(method)}: meta-test {' / '.join(units)} at the end of training, default "
         f"(mean ± SE over seeds), and for each variant the difference of means variant − default with a "
         f"{confidence} percentile bootstrap interval (seeds resampled within each arm, {reps} resamples, "
         f"seed {seed}); an interval that excludes 0 is an effect seed noise does not explain; {MISSING}: no run."
@@ -96,7 +110,7 @@ def build_ablation(
     )
     return Table(
         caption=caption,
-        label=f"tab:ablation-{method}",
+        label=f"tab:ablation-{method}" + ("-gain" if score == "gain" else ""),
         row_header="Variant",
         groups=tuple(env_label(env) for env in envs),
         subcolumns=SUBCOLUMNS,

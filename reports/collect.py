@@ -31,8 +31,10 @@ REQUIRED_TAGS: tuple[str, ...] = ("method", "variant", "env", "suite", "seed", "
 OPTIONAL_TAGS: tuple[str, ...] = ("config_hash", "git_sha")
 
 EVAL_METRICS: tuple[str, ...] = tuple(
-    f"eval/{split}/{metric}" for split in SPLITS for metric in ("success_rate", "return")
+    f"eval/{split}/{metric}" for split in SPLITS for metric in ("success_rate", "return", "return_episode_1")
 )
+"""Final values read per run; ``return_episode_1`` (the first, prior-belief episode) gives the ablation's
+adaptation gain."""
 RUN_COLUMNS: tuple[str, ...] = (
     ("run_id", "experiment", "status", "kind", "start_time", "end_time") + REQUIRED_TAGS + OPTIONAL_TAGS + EVAL_METRICS
 )

@@ -34,7 +34,7 @@ from reports.labels import (
     suite_short_name,
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
-from reports.render import to_html, to_latex, to_markdown
+from reports.render import MISSING, to_html, to_latex, to_markdown
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
 from reports.tables import build_aggregate, build_table1
@@ -157,8 +157,12 @@ def render_all(
     varied = ablation_envs(runs, method)
     if varied:
         order = [env for env in envs if env in varied] if envs else varied
-        table = build_ablation(runs, method, order, reps=reps, seed=seed)
-        written["ablation.md"] = _write(out_dir / "ablation.md", to_markdown(table))
+        parts = []
+        for title, score in (("Final score", "final"), ("Adaptation gain", "gain")):
+            table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score)
+            if any(cell.text != MISSING for row in table.rows for cell in row.cells):  # gain: needs return_episode_1
+                parts.append(f"## {title}\n\n{to_markdown(table)}")
+        written["ablation.md"] = _write(out_dir / "ablation.md", "\n".join(parts))
     curves = load_curves(tracking_uri, runs=runs)
     captions = []
     for suite in ordered(curves["suite"], suites):

@@ -264,6 +264,30 @@ def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_
     assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3.",)
 
 
+def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
+    rows = [  # (variant, seed, scored return, first-episode return), test split; train left unlogged
+        ("default", 0, -10.0, -15.0), ("default", 1, -12.0, -15.0), ("full", 0, -8.0, -16.0), ("full", 1, -8.0, -14.0)
+    ]  # fmt: skip
+    frame = pd.DataFrame(
+        [
+            {"method": "metacard", "variant": v, "env": "point-robot", "suite": "toy", "seed": seed,
+             "eval/test/return": ret, "eval/test/return_episode_1": first,
+             "eval/train/return": np.nan, "eval/train/return_episode_1": np.nan}
+            for v, seed, ret, first in rows
+        ]
+    )  # fmt: skip
+    gain = build_ablation(frame, score="gain", reps=500)
+    final = build_ablation(frame, reps=500)
+    assert [row.label for row in gain.rows] == ["MetaCARD", "MetaCARD (full)"]
+    assert [c.text for c in gain.rows[0].cells] == [MISSING, "4.00 ± 1.00"]  # gains 5 and 3
+    assert gain.rows[1].cells[1].text.startswith("+3.00 [")  # gains 8 and 6
+    low, high = (float(v) for v in gain.rows[1].cells[1].text.split("[")[1].rstrip("]").split(", "))
+    assert 1.0 <= low <= 3.0 <= high <= 5.0
+    assert "adaptation gain" in gain.caption and gain.label.endswith("-gain")
+    assert [c.text for c in final.rows[0].cells] == [MISSING, "-11.00 ± 1.00"]
+    assert final.rows[1].cells[1].value == pytest.approx(3.0)  # -8 against -11
+
+
 def test_difference_of_means_interval_is_exact_for_constant_arms_and_moves_with_a_shift() -> None:
     assert difference_of_means_ci([1.0, 1.0], [3.0, 3.0, 3.0]) == (2.0, 2.0)
     x, y = [0.0, 1.0, 5.0], [2.0, 2.5, 9.0, 4.0]
@@ -287,6 +311,7 @@ def test_render_all_writes_tables_and_figures(store: str, tmp_path: Path) -> Non
     assert "## Meta-World ML1" in aggregate and "## Half-Cheetah-Dir" in aggregate  # returns: one env at a time
     ablation = written["ablation.md"].read_text(encoding="utf-8")
     assert "variant − default" in ablation and "-40.00 [" in ablation.replace("−", "-")
+    assert "## Final score" in ablation and "## Adaptation gain" not in ablation  # no first-episode returns logged
     captions = written["captions.md"].read_text(encoding="utf-8")
     assert "- `curves_ml1`: " in captions and "mean over 3 seeds; bands: 95 % Student-t CI" in captions
 

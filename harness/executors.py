@@ -70,6 +70,29 @@ def guarded(fn: Callable[[Any], Any], item: Any, name: str) -> Outcome:
 OnDone = Callable[[int, Outcome], None]
 
 
+class _Reporter:
+    """Calls ``on_done`` for every outcome, in this process. An exception it raises (a progress line
+    to a closed pipe, a bug in a caller's hook) must not stop the jobs still running, whose results
+    would be lost or left half-written: the first one is kept and re-raised by ``reraise`` once every
+    job has ended. KeyboardInterrupt is not caught."""
+
+    def __init__(self, on_done: OnDone | None) -> None:
+        self.on_done = on_done
+        self.error: Exception | None = None
+
+    def __call__(self, index: int, outcome: Outcome) -> None:
+        if self.on_done is None:
+            return
+        try:
+            self.on_done(index, outcome)
+        except Exception as exc:  # noqa: BLE001 - re-raised after the last job
+            self.error = self.error or exc
+
+    def reraise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
 class Executor(Protocol):
     description: str
 
@@ -77,7 +100,8 @@ class Executor(Protocol):
         self, fn: Callable[[Any], Any], items: Sequence[Any], names: Sequence[str], on_done: OnDone | None = None
     ) -> list[Outcome]:
         """``fn`` over ``items`` in isolation; outcomes in the order of ``items``; ``on_done(index, outcome)``
-        is called in this process as each job ends."""
+        is called in this process as each job ends (the first exception it raises is re-raised after the
+        last job ends, never while jobs run)."""
         ...
 
 
@@ -143,11 +167,11 @@ class LocalExecutor:
         running: dict[Connection, tuple[multiprocessing.process.BaseProcess, int]] = {}
         started: dict[int, float] = {}
         procs: list[multiprocessing.process.BaseProcess] = []
+        report = _Reporter(on_done)
 
         def finish(index: int, outcome: Outcome) -> None:
             results[index] = outcome
-            if on_done is not None:
-                on_done(index, outcome)
+            report(index, outcome)
 
         def dispatch(conn: Connection, proc: multiprocessing.process.BaseProcess) -> None:
             if not todo:
@@ -197,6 +221,7 @@ class LocalExecutor:
             _stop_workers(list(running.items()))
             for proc in procs:
                 proc.join(5)
+        report.reraise()
         return [r for r in results if r is not None]
 
 
@@ -242,6 +267,7 @@ class DaskExecutor:
                 f"cannot connect to the Dask scheduler at {self.scheduler}: {error_line(exc)}"
             ) from None
         results: list[Outcome | None] = [None] * len(items)
+        report = _Reporter(on_done)
         with client:
             futures = {
                 client.submit(guarded, fn, item, name, key=f"{name}-{uuid.uuid4().hex[:8]}", pure=False): i
@@ -254,8 +280,8 @@ class DaskExecutor:
                 except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this job only
                     outcome = Outcome(names[i], None, f"dask: {error_line(exc)}")
                 results[i] = outcome
-                if on_done is not None:
-                    on_done(i, outcome)
+                report(i, outcome)
+        report.reraise()
         return [r for r in results if r is not None]
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from pathlib import Path
 
@@ -95,3 +96,18 @@ def test_local_executor_isolates_a_raising_and_a_dying_job() -> None:
     assert out[1].error == "RuntimeError: bad cell" and "Traceback" in (out[1].traceback or "")
     assert out[2].error == "worker process died (exit code 3)"
     assert sorted(seen) == list(range(len(items)))
+
+
+@pytest.mark.timeout(120)
+def test_a_raising_progress_callback_loses_no_job_and_leaves_no_worker_behind() -> None:
+    seen: list[int] = []
+
+    def on_done(index: int, _: object) -> None:
+        seen.append(index)
+        if len(seen) == 1:
+            raise BrokenPipeError("progress line to a closed pipe")
+
+    with pytest.raises(BrokenPipeError, match="closed pipe"):
+        LocalExecutor(workers=2).map(_job, [1, 2, 3, 4], ["1", "2", "3", "4"], on_done)
+    assert sorted(seen) == [0, 1, 2, 3]  # every job ran to its end and was reported
+    assert multiprocessing.active_children() == []

@@ -2,12 +2,12 @@
 
 Rows are the method's variants, the default first; per env a Train and a Test column. The default's
 cell is its final score (mean ± SE over seeds), every other variant's the difference of means
-``variant − default`` with a percentile bootstrap interval over seeds (each arm resampled within
-itself, ``stats.difference_of_means_ci``), so a reader sees at once whether a component's effect is
-distinguishable from seed noise. ``score="gain"`` tabulates the adaptation gain instead: the scored
-episode's return minus the first (prior-belief) episode's, which moves when inference changes the
-behaviour even where the final score barely does. Input: a ``collect.load_runs`` frame filtered to
-one budget/study.
+``variant − default`` with a percentile bootstrap interval over seeds (paired by seed where both arms
+ran the same seeds, else each arm resampled within itself, ``stats.difference_of_means_ci``), so a
+reader sees at once whether a component's effect is distinguishable from seed noise.
+``score="gain"`` tabulates the adaptation gain instead: the scored episode's return minus the first
+(prior-belief) episode's, which moves when inference changes the behaviour even where the final score
+barely does. Input: a ``collect.load_runs`` frame filtered to one budget/study.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pandas as pd
 from reports.collect import metric_key
 from reports.labels import DEFAULT_VARIANT, PAPER_ENV_ORDER, SPLITS, env_label, method_label, ordered, ordered_rows
 from reports.render import MISSING, Cell, Row, Table
-from reports.stats import difference_of_means_ci, mean_and_se, require_unique_cells
+from reports.stats import difference_of_means_ci, mean_and_se, require_unique_cells, stratified_bootstrap_ci
 from reports.tables import SUBCOLUMNS, cell_text, env_scores
 
 __all__ = ["ablation_envs", "build_ablation"]
@@ -43,16 +43,33 @@ Score = Literal["final", "gain"]
 GAIN_UNIT = "adaptation gain (scored − first-episode return)"
 
 
-def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, split: str, score: Score) -> np.ndarray:
-    """One variant's per-seed values [seeds] on ``env``: its final score (display-scaled) or its gain."""
+def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, split: str, score: Score) -> pd.Series:
+    """One variant's values on ``env``, indexed by seed: its final score (display-scaled) or its gain."""
     rows = frame[(frame["method"] == method) & (frame["variant"] == variant) & (frame["env"] == env)]
+    rows = rows.set_index("seed").sort_index()
     if score == "gain":
         gain = rows[metric_key(split, "return")] - rows[metric_key(split, "return_episode_1")]
-        return gain.dropna().to_numpy(dtype=float)
+        return gain.dropna().astype(float)
     if rows.empty:
-        return np.empty(0)
+        return pd.Series(dtype=float)
     spec = env_scores(rows, [env])[env]
-    return rows[metric_key(split, spec.metric)].dropna().to_numpy(dtype=float) * spec.scale
+    return rows[metric_key(split, spec.metric)].dropna().astype(float) * spec.scale
+
+
+def _difference(
+    default: pd.Series, arm: pd.Series, reps: int, alpha: float, seed: int
+) -> tuple[float, float, float, bool]:
+    """``mean(arm) − mean(default)`` with its bootstrap interval, and whether it was paired by seed.
+
+    Where both arms ran the same seeds (two or more), the seed fixed each pair's initial weights, tasks
+    and random streams alike (common random numbers), so the per-seed differences are resampled; else
+    each arm is resampled within itself."""
+    if len(arm) > 1 and set(arm.index) == set(default.index):
+        diffs = (arm - default.reindex(arm.index)).to_numpy()  # [seeds]
+        low, high = stratified_bootstrap_ci(diffs[:, None], np.mean, reps, alpha, seed)
+        return float(diffs.mean()), low, high, True
+    low, high = difference_of_means_ci(default.to_numpy(), arm.to_numpy(), reps, alpha, seed)
+    return float(arm.mean() - default.mean()), low, high, False
 
 
 def build_ablation(
@@ -74,6 +91,7 @@ def build_ablation(
     specs = env_scores(frame, envs)
     variants = [variant for _, variant in ordered_rows(zip(frame["method"], frame["variant"], strict=True))]
     seeds: dict[str, set[int]] = {}
+    pairing: dict[str, set[bool]] = {}
     columns: list[list[Cell]] = []
     for env in envs:
         for split in SPLITS:
@@ -84,11 +102,11 @@ def build_ablation(
                 if arm.size:
                     seeds.setdefault(variant, set()).add(arm.size)
                 if variant == DEFAULT_VARIANT and arm.size:
-                    mean, se = mean_and_se(arm)
+                    mean, se = mean_and_se(arm.to_numpy())
                     column.append(Cell(cell_text(mean, se, arm.size, decimals), mean))
                 elif arm.size and default.size:
-                    delta = float(arm.mean() - default.mean())
-                    low, high = difference_of_means_ci(default, arm, reps, alpha, seed)
+                    delta, low, high, paired = _difference(default, arm, reps, alpha, seed)
+                    pairing.setdefault(variant, set()).add(paired)
                     text = f"{delta:+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}]"
                     column.append(Cell(text, delta))
                 else:
@@ -102,11 +120,20 @@ def build_ablation(
     caption = (
         f"Ablation of {method_label(method)}: meta-test {' / '.join(units)} at the end of training, default "
         f"(mean ± SE over seeds), and for each variant the difference of means variant − default with a "
-        f"{confidence} percentile bootstrap interval (seeds resampled within each arm, {reps} resamples, "
-        f"seed {seed}); an interval that excludes 0 is an effect seed noise does not explain; {MISSING}: no run."
+        f"{confidence} percentile bootstrap interval ({reps} resamples, seed {seed}): of the per-seed "
+        f"differences where both arms ran the same seeds (a seed fixes initial weights, tasks and random "
+        f"streams in both), else of each arm within itself; an interval that excludes 0 is an effect seed "
+        f"noise does not explain; {MISSING}: no run."
     )
+
+    def how(variant: str) -> str:
+        kinds = {True: "paired", False: "independent"}
+        return "" if variant not in pairing else f", {'/'.join(kinds[p] for p in sorted(pairing[variant]))}"
+
     counts = "; ".join(
-        f"{method_label(method, v)}: {'/'.join(str(n) for n in sorted(seeds[v]))}" for v in variants if v in seeds
+        f"{method_label(method, v)}: {'/'.join(str(n) for n in sorted(seeds[v]))}{how(v)}"
+        for v in variants
+        if v in seeds
     )
     return Table(
         caption=caption,

@@ -260,13 +260,14 @@ def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_
     assert [c.value for c in no_lcard.cells] == pytest.approx([-20.0, -40.0, -40.0, -30.0])
     assert no_lcard.cells[1].text.startswith("-40.00 [")
     low, high = (float(v) for v in no_lcard.cells[1].text.split("[")[1].rstrip("]").split(", "))
-    assert -50.0 <= low <= -40.0 <= high <= -20.0  # the default arm is constant: the no-lcard means span 50..80
-    assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3.",)
+    assert -50.0 <= low <= -40.0 <= high <= -20.0  # seeds 0 1 2 in both arms, paired: differences -50, -50, -20
+    assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3, paired.",)
 
 
 def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
     rows = [  # (variant, seed, scored return, first-episode return), test split; train left unlogged
-        ("default", 0, -10.0, -15.0), ("default", 1, -12.0, -15.0), ("full", 0, -8.0, -16.0), ("full", 1, -8.0, -14.0)
+        ("default", 0, -10.0, -15.0), ("default", 1, -12.0, -15.0), ("full", 0, -8.0, -16.0), ("full", 1, -8.0, -14.0),
+        ("no-lcard", 5, -9.0, -15.0), ("no-lcard", 6, -9.0, -15.0),  # other seeds than the default's: not paired
     ]  # fmt: skip
     frame = pd.DataFrame(
         [
@@ -278,11 +279,16 @@ def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
     )  # fmt: skip
     gain = build_ablation(frame, score="gain", reps=500)
     final = build_ablation(frame, reps=500)
-    assert [row.label for row in gain.rows] == ["MetaCARD", "MetaCARD (full)"]
+    assert [row.label for row in gain.rows] == ["MetaCARD", "MetaCARD (full)", "MetaCARD (w/o L_CARD)"]
     assert [c.text for c in gain.rows[0].cells] == [MISSING, "4.00 ± 1.00"]  # gains 5 and 3
-    assert gain.rows[1].cells[1].text.startswith("+3.00 [")  # gains 8 and 6
-    low, high = (float(v) for v in gain.rows[1].cells[1].text.split("[")[1].rstrip("]").split(", "))
-    assert 1.0 <= low <= 3.0 <= high <= 5.0
+    # full: gains 8 and 6 on the same seeds, so the paired differences are 3 and 3: an exact interval
+    assert gain.rows[1].cells[1].text == "+3.00 [+3.00, +3.00]"
+    # no-lcard: gains 6 and 6 on other seeds; independent arms: 6 minus a resampled default mean in [3, 5]
+    assert gain.rows[2].cells[1].text.startswith("+2.00 [")
+    low, high = (float(v) for v in gain.rows[2].cells[1].text.split("[")[1].rstrip("]").split(", "))
+    assert 1.0 <= low < 2.0 < high <= 3.0
+    arms = "MetaCARD: 2; MetaCARD (full): 2, paired; MetaCARD (w/o L_CARD): 2, independent"
+    assert gain.notes == (f"Seeds per arm: {arms}.",)
     assert "adaptation gain" in gain.caption and gain.label.endswith("-gain")
     assert [c.text for c in final.rows[0].cells] == [MISSING, "-11.00 ± 1.00"]
     assert final.rows[1].cells[1].value == pytest.approx(3.0)  # -8 against -11

@@ -2,8 +2,8 @@
 
 Rows are the method's variants, the default first; per env a Train and a Test column. The default's
 cell is its final score (mean ± SE over seeds), every other variant's the difference of means
-``variant − default`` with a percentile bootstrap interval over seeds (paired by seed where both arms
-ran the same seeds, else each arm resampled within itself, ``stats.difference_of_means_ci``), so a
+``variant − default`` with a percentile bootstrap interval over seeds (paired on the seeds both arms
+ran, else each arm resampled within itself, ``stats.difference_of_means_ci``), so a
 reader sees at once whether a component's effect is distinguishable from seed noise.
 ``score="gain"`` tabulates the adaptation gain instead: the scored episode's return minus the first
 (prior-belief) episode's, which moves when inference changes the behaviour even where the final score
@@ -58,18 +58,19 @@ def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, split: str, s
 
 def _difference(
     default: pd.Series, arm: pd.Series, reps: int, alpha: float, seed: int
-) -> tuple[float, float, float, bool]:
-    """``mean(arm) − mean(default)`` with its bootstrap interval, and whether it was paired by seed.
+) -> tuple[float, float, float, int]:
+    """``variant − default`` with its bootstrap interval, and the number of seeds it was paired on (0: not).
 
-    Where both arms ran the same seeds (two or more), the seed fixed each pair's initial weights, tasks
-    and random streams alike (common random numbers), so the per-seed differences are resampled; else
-    each arm is resampled within itself."""
-    if len(arm) > 1 and set(arm.index) == set(default.index):
-        diffs = (arm - default.reindex(arm.index)).to_numpy()  # [seeds]
+    On the seeds both arms ran (two or more), one seed fixed both runs' initial weights, tasks and random
+    streams (common random numbers), so the per-seed differences over those seeds are resampled; seeds
+    only one arm ran are left out. With fewer than two common seeds each arm is resampled within itself."""
+    common = arm.index.intersection(default.index)
+    if len(common) > 1:
+        diffs = (arm[common] - default[common]).to_numpy()  # [common seeds]
         low, high = stratified_bootstrap_ci(diffs[:, None], np.mean, reps, alpha, seed)
-        return float(diffs.mean()), low, high, True
+        return float(diffs.mean()), low, high, len(common)
     low, high = difference_of_means_ci(default.to_numpy(), arm.to_numpy(), reps, alpha, seed)
-    return float(arm.mean() - default.mean()), low, high, False
+    return float(arm.mean() - default.mean()), low, high, 0
 
 
 def build_ablation(
@@ -91,7 +92,7 @@ def build_ablation(
     specs = env_scores(frame, envs)
     variants = [variant for _, variant in ordered_rows(zip(frame["method"], frame["variant"], strict=True))]
     seeds: dict[str, set[int]] = {}
-    pairing: dict[str, set[bool]] = {}
+    pairing: dict[str, set[int]] = {}  # variant -> seeds paired on (0: independent arms)
     columns: list[list[Cell]] = []
     for env in envs:
         for split in SPLITS:
@@ -105,8 +106,8 @@ def build_ablation(
                     mean, se = mean_and_se(arm.to_numpy())
                     column.append(Cell(cell_text(mean, se, arm.size, decimals), mean))
                 elif arm.size and default.size:
-                    delta, low, high, paired = _difference(default, arm, reps, alpha, seed)
-                    pairing.setdefault(variant, set()).add(paired)
+                    delta, low, high, paired_on = _difference(default, arm, reps, alpha, seed)
+                    pairing.setdefault(variant, set()).add(paired_on)
                     text = f"{delta:+.{decimals}f} [{low:+.{decimals}f}, {high:+.{decimals}f}]"
                     column.append(Cell(text, delta))
                 else:
@@ -121,14 +122,14 @@ def build_ablation(
         f"Ablation of {method_label(method)}: meta-test {' / '.join(units)} at the end of training, default "
         f"(mean ± SE over seeds), and for each variant the difference of means variant − default with a "
         f"{confidence} percentile bootstrap interval ({reps} resamples, seed {seed}): of the per-seed "
-        f"differences where both arms ran the same seeds (a seed fixes initial weights, tasks and random "
-        f"streams in both), else of each arm within itself; an interval that excludes 0 is an effect seed "
-        f"noise does not explain; {MISSING}: no run."
+        f"differences on the seeds both arms ran (a seed fixes initial weights, tasks and random streams in "
+        f"both), else of each arm within itself; an interval that excludes 0 is an effect seed noise does "
+        f"not explain; {MISSING}: no run."
     )
 
     def how(variant: str) -> str:
-        kinds = {True: "paired", False: "independent"}
-        return "" if variant not in pairing else f", {'/'.join(kinds[p] for p in sorted(pairing[variant]))}"
+        kinds = [f"paired on {n}" if n else "independent" for n in sorted(pairing.get(variant, ()))]
+        return f", {'/'.join(kinds)}" if kinds else ""
 
     counts = "; ".join(
         f"{method_label(method, v)}: {'/'.join(str(n) for n in sorted(seeds[v]))}{how(v)}"

@@ -261,13 +261,14 @@ def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_
     assert no_lcard.cells[1].text.startswith("-40.00 [")
     low, high = (float(v) for v in no_lcard.cells[1].text.split("[")[1].rstrip("]").split(", "))
     assert -50.0 <= low <= -40.0 <= high <= -20.0  # seeds 0 1 2 in both arms, paired: differences -50, -50, -20
-    assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3, paired.",)
+    assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3, paired on 3.",)
 
 
 def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
     rows = [  # (variant, seed, scored return, first-episode return), test split; train left unlogged
         ("default", 0, -10.0, -15.0), ("default", 1, -12.0, -15.0), ("full", 0, -8.0, -16.0), ("full", 1, -8.0, -14.0),
         ("no-lcard", 5, -9.0, -15.0), ("no-lcard", 6, -9.0, -15.0),  # other seeds than the default's: not paired
+        ("full", 9, -30.0, -10.0),  # a seed the default did not run: left out of the paired difference
     ]  # fmt: skip
     frame = pd.DataFrame(
         [
@@ -287,11 +288,11 @@ def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
     assert gain.rows[2].cells[1].text.startswith("+2.00 [")
     low, high = (float(v) for v in gain.rows[2].cells[1].text.split("[")[1].rstrip("]").split(", "))
     assert 1.0 <= low < 2.0 < high <= 3.0
-    arms = "MetaCARD: 2; MetaCARD (full): 2, paired; MetaCARD (w/o L_CARD): 2, independent"
+    arms = "MetaCARD: 2; MetaCARD (full): 3, paired on 2; MetaCARD (w/o L_CARD): 2, independent"
     assert gain.notes == (f"Seeds per arm: {arms}.",)
     assert "adaptation gain" in gain.caption and gain.label.endswith("-gain")
     assert [c.text for c in final.rows[0].cells] == [MISSING, "-11.00 ± 1.00"]
-    assert final.rows[1].cells[1].value == pytest.approx(3.0)  # -8 against -11
+    assert final.rows[1].cells[1].value == pytest.approx(3.0)  # -8 against -11 on seeds 0 and 1
 
 
 def test_difference_of_means_interval_is_exact_for_constant_arms_and_moves_with_a_shift() -> None:

@@ -521,7 +521,7 @@ TOY_SMALL_SIZES: Mapping[str, Any] = {
 The toys are 2-D point robots and a bandit; at the shared small sizes (2 × 256, 8 × 128) a 60-iteration
 run cost 2.5–3 h for three seeds on this CPU, which left the toy ablations unaffordable. These sizes are
 the learning tests' (PEARL and MetaCARD adapt on both point robots with them, docs/methods/metacard.md)
-and make a step ~4× cheaper (docs/budgets.md, "Toys")."""
+and make a step 4.5–4.7× cheaper (docs/budgets.md, "Toys")."""
 
 
 def sac_family_small_overrides(kind: SuiteKind) -> dict[str, Any]:

@@ -155,8 +155,8 @@ def render_all(
         written["aggregate.md"] = _write(out_dir / "aggregate.md", "\n".join(sections))
     method, _ = ABLATION
     varied = ablation_envs(runs, method)
-    if varied:
-        order = [env for env in envs if env in varied] if envs else varied
+    order = [env for env in envs if env in varied] if envs else varied
+    if order:
         parts = []
         for title, score in (("Final score", "final"), ("Adaptation gain", "gain")):
             table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score)

@@ -19,7 +19,16 @@ import numpy as np
 import pandas as pd
 
 from reports.collect import metric_key
-from reports.labels import DEFAULT_VARIANT, PAPER_ENV_ORDER, SPLITS, env_label, method_label, ordered, ordered_rows
+from reports.labels import (
+    DEFAULT_VARIANT,
+    PAPER_ENV_ORDER,
+    SPLITS,
+    ScoreSpec,
+    env_label,
+    method_label,
+    ordered,
+    ordered_rows,
+)
 from reports.render import MISSING, Cell, Row, Table
 from reports.stats import difference_of_means_ci, mean_and_se, require_unique_cells, stratified_bootstrap_ci
 from reports.tables import SUBCOLUMNS, cell_text, env_scores
@@ -43,16 +52,13 @@ Score = Literal["final", "gain"]
 GAIN_UNIT = "adaptation gain (scored − first-episode return)"
 
 
-def _arm(frame: pd.DataFrame, method: str, variant: str, env: str, split: str, score: Score) -> pd.Series:
-    """One variant's values on ``env``, indexed by seed: its final score (display-scaled) or its gain."""
-    rows = frame[(frame["method"] == method) & (frame["variant"] == variant) & (frame["env"] == env)]
-    rows = rows.set_index("seed").sort_index()
+def _arm(frame: pd.DataFrame, variant: str, env: str, spec: ScoreSpec, split: str, score: Score) -> pd.Series:
+    """One variant's values on ``env`` (scored by ``spec``), indexed by seed: its final score
+    (display-scaled) or its gain."""
+    rows = frame[(frame["variant"] == variant) & (frame["env"] == env)].set_index("seed").sort_index()
     if score == "gain":
         gain = rows[metric_key(split, "return")] - rows[metric_key(split, "return_episode_1")]
         return gain.dropna().astype(float)
-    if rows.empty:
-        return pd.Series(dtype=float)
-    spec = env_scores(rows, [env])[env]
     return rows[metric_key(split, spec.metric)].dropna().astype(float) * spec.scale
 
 
@@ -96,10 +102,10 @@ def build_ablation(
     columns: list[list[Cell]] = []
     for env in envs:
         for split in SPLITS:
-            default = _arm(frame, method, DEFAULT_VARIANT, env, split, score)
+            default = _arm(frame, DEFAULT_VARIANT, env, specs[env], split, score)
             column = []
             for variant in variants:
-                arm = _arm(frame, method, variant, env, split, score)
+                arm = _arm(frame, variant, env, specs[env], split, score)
                 if arm.size:
                     seeds.setdefault(variant, set()).add(arm.size)
                 if variant == DEFAULT_VARIANT and arm.size:

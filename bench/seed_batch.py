@@ -102,7 +102,7 @@ def sweep(
         batches = {k: seed_trials(cfg, k, obs_dim, act_dim, device) for k in ks}
     else:
         batches = {k: seed_batches(agents[k].data_spec, k, obs_dim, act_dim, device) for k in ks}
-    steps = args.steps or (4 if args.quick else 100 if budget == "smoke" and not on_policy else 8)
+    steps = args.steps or (4 if args.quick else 8 if on_policy else 100 if budget == "smoke" else 20)
     rounds, warmup = (1, 1) if args.quick else (4, 3)
     sch = cfg.schedule
 

@@ -392,6 +392,17 @@ def step_to_device(device: torch.device, num_seeds: int, *arrays: np.ndarray) ->
     return tuple(both.split([p.shape[1] for p in parts], dim=2))
 
 
+def slot_index(device: torch.device, slots: np.ndarray) -> Tensor:
+    """Flat (seed-major) slot numbers as an int64 index tensor on ``device``."""
+    return torch.as_tensor(np.asarray(slots, np.int64), device=device)
+
+
+def mark_episode_start(new_episode: Tensor, slots: np.ndarray) -> None:
+    """In place: the next input of ``slots`` carries d = 1, a new episode of the same trial (``new_episode``
+    [K, E, 1])."""
+    new_episode.view(-1, 1)[slot_index(new_episode.device, slots)] = 1.0
+
+
 class RawActionRecorder:
     """Per slot, the raw Gaussian samples u of every observed (active) step since ``reset``, kept on the
     host: ``act`` fetches u (one copy per step) and clips it there, so recording costs no second copy."""

@@ -30,11 +30,13 @@ from baselines.ppo import (
     gaussian_log_prob,
     host_actions,
     learning_rate,
+    mark_episode_start,
     ppo_update,
     prepare_trials,
     previous_step,
     sample_action,
     set_learning_rate,
+    slot_index,
     step_to_device,
     take_trials,
 )
@@ -188,25 +190,22 @@ class RL2Agent:
         self.new_episode = self.new_episode.masked_fill(on, 0.0)
         self.recorder.record(u, active)
 
-    def _slots(self, slots: np.ndarray) -> Tensor:
-        return torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
-
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         """The trial goes on: the GRU state is kept whatever ``infer`` says; the next input carries d = 1."""
-        self.new_episode.view(-1, 1)[self._slots(slots)] = 1.0
+        mark_episode_start(self.new_episode, slots)
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the state of ``slots`` by the GRU state after reading ``context`` [n, N, *] as one episode,
         each slot with its seed's networks."""
         for k, positions, seed_rows in slots_by_seed(slots, self.h.shape[1]):
-            mine = self._slots(positions)
+            mine = slot_index(self.device, positions)
             obs, act, rew = (x[mine][None] for x in (context.obs, context.act, context.rew))  # [1, n, N, *]
             with torch.no_grad():
                 prev_act = F.pad(act[:, :, :-1], (0, 0, 1, 0))
                 prev_rew = F.pad(rew[:, :, :-1], (0, 0, 1, 0))
                 x = self.net.inputs(self._norm_obs(obs, k), torch.zeros_like(rew), prev_act, prev_rew, k)
                 h_last = self.net.gru.unroll(x, seed=k)[1][0]
-            rows = self._slots(seed_rows)
+            rows = slot_index(self.device, seed_rows)
             self.h[k, rows] = h_last
             self.prev_act[k, rows] = act[0, :, -1]
             self.prev_rew[k, rows] = rew[0, :, -1]

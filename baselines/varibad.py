@@ -32,12 +32,14 @@ from baselines.ppo import (
     gaussian_log_prob,
     host_actions,
     learning_rate,
+    mark_episode_start,
     masked_mean,
     ppo_update,
     prepare_trials,
     previous_step,
     sample_action,
     set_learning_rate,
+    slot_index,
     step_to_device,
     take_trials,
 )
@@ -537,23 +539,20 @@ class VariBADAgent:
         self.recorder.record(self._pending, active)
         self._pending = None
 
-    def _slots(self, slots: np.ndarray) -> Tensor:
-        return torch.as_tensor(np.asarray(slots, np.int64), device=self.device)
-
     def end_episode(self, slots: np.ndarray, infer: bool) -> None:
         """The trial goes on: the belief is kept whatever ``infer`` says; the next transition carries d = 1."""
-        self.new_episode.view(-1, 1)[self._slots(slots)] = 1.0
+        mark_episode_start(self.new_episode, slots)
 
     def condition(self, slots: np.ndarray, context: TransitionBatch) -> None:
         """Replace the belief of ``slots`` by the posterior after encoding ``context`` [n, N, *] from the prior,
         each slot with its seed's encoder."""
         for k, positions, rows in slots_by_seed(slots, self.h.shape[1]):
-            mine = self._slots(positions)
+            mine = slot_index(self.device, positions)
             act, next_obs, rew = (x[mine][None] for x in (context.act, context.next_obs, context.rew))
             with torch.no_grad():
                 x = self.encoder.inputs(act, next_obs, rew, torch.zeros_like(rew), k)
-                self.h[k, self._slots(rows)] = self.encoder.unroll(x, seed=k)[0, :, -1]
-        self.new_episode.view(-1, 1)[self._slots(slots)] = 1.0
+                self.h[k, slot_index(self.device, rows)] = self.encoder.unroll(x, seed=k)[0, :, -1]
+        mark_episode_start(self.new_episode, slots)
         with torch.no_grad():
             self.mu, self.logvar = self.encoder.posterior(self.h)
 

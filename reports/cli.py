@@ -2,7 +2,7 @@
 
     python -m reports table --tracking-uri URI [--experiment NAME ...] [--out DIR]
         [--budget B] [--methods M ...] [--envs E ...] [--include-unfinished]
-        [--kind {run,trial,report} ...] [--reps N] [--bootstrap-seed S]
+        [--kind {run,trial,report} ...] [--reps N] [--bootstrap-seed S] [--interval {t,bootstrap}]
     python -m reports tsne --tracking-uri URI --env ENV [--experiment NAME ...] [--out DIR]
         [--budget B] [--methods M ...] [--variant V] [--split {train,test,all}]
         [--seed S] [--random-state R] [--include-unfinished] [--kind ...]
@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from reports.errors import ReportInputError
-from reports.labels import KINDS
+from reports.labels import INTERVALS, KINDS
 
 EXIT_BAD_INPUT = 2
 
@@ -44,6 +44,9 @@ def _parser() -> argparse.ArgumentParser:
     table.add_argument("--envs", nargs="+", metavar="E", help="only these env tags, in this column order")
     table.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     table.add_argument("--bootstrap-seed", type=int, default=0)
+    table.add_argument("--interval", choices=INTERVALS, default="t",
+                       help="ablation.md's intervals of variant − default: Student/Welch t (default: calibrated at "
+                            "2-5 seeds) or percentile bootstrap (bench/interval_coverage.py)")  # fmt: skip
 
     tsne = commands.add_parser("tsne", parents=[common], help="t-SNE of latents.npz artifacts (Fig. 6)")
     tsne.add_argument("--env", required=True, help="env tag, e.g. faucet-close")
@@ -64,6 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             written = render_all(
                 args.tracking_uri, args.out, args.experiments, args.budget, args.methods, args.envs,
                 args.include_unfinished, reps=args.reps, seed=args.bootstrap_seed, kinds=args.kinds or ["run"],
+                interval=args.interval,
             )  # fmt: skip
         else:
             written = render_tsne(

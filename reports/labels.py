@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 PAPER_METHOD_ORDER: tuple[str, ...] = ("rl2", "varibad", "ccm", "pearl", "sfc", "metacard")
 """Row order of the paper's Table 1."""
@@ -62,6 +63,11 @@ SPLITS: tuple[str, ...] = ("train", "test")
 KINDS: tuple[str, ...] = ("run", "trial", "report")
 """Values of a run's ``kind`` tag: a single or study run, a tuning trial's run, a study's
 report run. Reports read ``run`` unless asked otherwise."""
+
+Interval = Literal["t", "bootstrap"]
+INTERVALS: tuple[Interval, ...] = ("t", "bootstrap")
+"""How ``ablation.md`` draws the interval of a difference variant − default (``reports.ablation``):
+Student/Welch t, or the percentile bootstrap."""
 
 SUITE_SHORT_NAMES: dict[str, str] = {"metaworld-ml1": "ml1", "mujoco": "mujoco", "toy": "toy"}
 """Short suite names used in file names (``curves_ml1.png``); other suites keep their tag."""

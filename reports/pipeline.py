@@ -26,6 +26,7 @@ from reports.labels import (
     DEFAULT_VARIANT,
     PAPER_METHOD_ORDER,
     SUITE_SHORT_NAMES,
+    Interval,
     env_label,
     method_label,
     ordered,
@@ -115,6 +116,7 @@ def render_all(
     seed: int = 0,
     kinds: Sequence[str] | None = ("run",),
     notify: Notify | None = print_note,
+    interval: Interval = "t",
 ) -> dict[str, Path]:
     """Write every table and figure the selected runs support into ``out_dir``:
     ``table1.{md,tex,html}``; ``aggregate.md`` (one section per success-scored suite, one per
@@ -122,7 +124,7 @@ def render_all(
     ``curves_<suite>.{pdf,png}`` per suite (``curves_ml1``, ``curves_mujoco``, ...);
     ``ablation.{pdf,png}`` when MetaCARD has runs of its default and another variant on one
     env (``_ablation_variants``), with ``ablation.md``, each variant's difference from the default
-    and its bootstrap interval (``reports.ablation``); and
+    and its ``interval`` interval (``reports.ablation``: ``t`` or ``bootstrap``); and
     ``captions.md``, one caption per figure.
 
     ``envs`` also fixes the column order. ``reps``/``seed``: bootstrap resamples and seed.
@@ -159,7 +161,7 @@ def render_all(
     if order:
         parts = []
         for title, score in (("Final score", "final"), ("Adaptation gain", "gain")):
-            table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score)
+            table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score, interval=interval)
             if any(cell.text != MISSING for row in table.rows for cell in row.cells):  # gain: needs return_episode_1
                 parts.append(f"## {title}\n\n{to_markdown(table)}")
         written["ablation.md"] = _write(out_dir / "ablation.md", "\n".join(parts))

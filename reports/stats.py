@@ -139,6 +139,22 @@ def difference_of_means_ci(
     return _percentile_interval(y_means - x_means, alpha)
 
 
+def welch_interval(x: ArrayLike, y: ArrayLike, alpha: float = 0.05) -> tuple[float, float]:
+    """Welch's two-sided (1 - alpha) t interval of ``mean(y) - mean(x)`` for independent arms x [Rx] and
+    y [Ry], each of two or more values: standard error ``sqrt(s_x²/Rx + s_y²/Ry)``, Welch–Satterthwaite
+    degrees of freedom. Returns (low, high); both arms constant gives the point."""
+    xs, ys = (np.asarray(a, dtype=float).ravel() for a in (x, y))
+    if xs.size < 2 or ys.size < 2:
+        raise ValueError(f"welch_interval needs two or more values per arm, got {xs.size} and {ys.size}")
+    vx, vy = xs.var(ddof=1) / xs.size, ys.var(ddof=1) / ys.size  # squared standard errors
+    delta = float(ys.mean() - xs.mean())
+    if vx + vy == 0:
+        return delta, delta
+    df = (vx + vy) ** 2 / (vx**2 / (xs.size - 1) + vy**2 / (ys.size - 1))
+    half_width = float(scipy_stats.t.ppf(1 - alpha / 2, df) * np.sqrt(vx + vy))
+    return delta - half_width, delta + half_width
+
+
 def require_unique_cells(frame: pd.DataFrame) -> None:
     """Raise ``ReportInputError`` if a (method, variant, env, seed) cell holds several runs,
     e.g. two budgets or two studies in one frame."""

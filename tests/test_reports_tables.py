@@ -21,6 +21,7 @@ import pandas as pd
 import pytest
 from mlflow import MlflowClient
 from mlflow.entities import Metric
+from scipy import stats
 
 from reports.ablation import ablation_envs, build_ablation
 from reports.cli import main
@@ -28,7 +29,7 @@ from reports.collect import load_curves, load_runs
 from reports.errors import ReportInputError
 from reports.pipeline import render_all
 from reports.render import MISSING, to_html, to_latex, to_markdown
-from reports.stats import difference_of_means_ci, score_matrix
+from reports.stats import difference_of_means_ci, score_matrix, welch_interval
 from reports.tables import build_aggregate, build_table1
 
 GOLDEN_DIR = Path(__file__).parent / "fixtures" / "reports"
@@ -258,10 +259,15 @@ def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_
     assert [c.text for c in default.cells] == ["90.00 ± 5.77", "100.00 ± 0.00", "60.00 ± 5.77", "50.00 ± 5.77"]
     # no-lcard: door-close train 60/70/80 (-20), test 50/50/80 (-40); button-press 20 x 3 (-40), 10/20/30 (-30).
     assert [c.value for c in no_lcard.cells] == pytest.approx([-20.0, -40.0, -40.0, -30.0])
-    assert no_lcard.cells[1].text.startswith("-40.00 [")
-    low, high = (float(v) for v in no_lcard.cells[1].text.split("[")[1].rstrip("]").split(", "))
-    assert -50.0 <= low <= -40.0 <= high <= -20.0  # seeds 0 1 2 in both arms, paired: differences -50, -50, -20
+    # Seeds 0 1 2 in both arms, paired: differences -50, -50, -20, sd sqrt(300), SE 10; t(0.975, 2) = 4.3027.
+    assert no_lcard.cells[1].text == "-40.00 [-83.03, +3.03]"
+    assert "Student-t interval of the per-seed differences" in table.caption
     assert table.notes == ("Seeds per arm: MetaCARD: 3; MetaCARD (w/o L_CARD): 3, paired on 3.",)
+    bootstrap = build_ablation(runs, "metacard", reps=500, interval="bootstrap").rows[1].cells[1].text
+    low, high = (float(v) for v in bootstrap.split("[")[1].rstrip("]").split(", "))
+    assert -50.0 <= low <= -40.0 <= high <= -20.0  # within the three differences: narrower than t at 3 seeds
+    with pytest.raises(ValueError, match="interval must be one of t, bootstrap"):
+        build_ablation(runs, "metacard", interval="bca")
 
 
 def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
@@ -284,15 +290,41 @@ def test_ablation_gain_is_the_scored_minus_the_first_episode_return() -> None:
     assert [c.text for c in gain.rows[0].cells] == [MISSING, "4.00 ± 1.00"]  # gains 5 and 3
     # full: gains 8 and 6 on the same seeds, so the paired differences are 3 and 3: an exact interval
     assert gain.rows[1].cells[1].text == "+3.00 [+3.00, +3.00]"
-    # no-lcard: gains 6 and 6 on other seeds; independent arms: 6 minus a resampled default mean in [3, 5]
-    assert gain.rows[2].cells[1].text.startswith("+2.00 [")
-    low, high = (float(v) for v in gain.rows[2].cells[1].text.split("[")[1].rstrip("]").split(", "))
-    assert 1.0 <= low < 2.0 < high <= 3.0
+    # no-lcard: gains 6 and 6 on other seeds, independent arms; Welch: SE² = var(5, 3)/2 + 0 = 1, df = 1,
+    # t(0.975, 1) = 12.706
+    assert gain.rows[2].cells[1].text == "+2.00 [-10.71, +14.71]"
+    boot = build_ablation(frame, score="gain", reps=500, interval="bootstrap").rows[2].cells[1].text
+    low, high = (float(v) for v in boot.split("[")[1].rstrip("]").split(", "))
+    assert 1.0 <= low < 2.0 < high <= 3.0  # 6 minus a resampled default mean in [3, 5]
     arms = "MetaCARD: 2; MetaCARD (full): 3, paired on 2; MetaCARD (w/o L_CARD): 2, independent"
     assert gain.notes == (f"Seeds per arm: {arms}.",)
     assert "adaptation gain" in gain.caption and gain.label.endswith("-gain")
     assert [c.text for c in final.rows[0].cells] == [MISSING, "-11.00 ± 1.00"]
     assert final.rows[1].cells[1].value == pytest.approx(3.0)  # -8 against -11 on seeds 0 and 1
+
+
+def test_an_arm_of_one_seed_shows_its_difference_without_an_interval() -> None:
+    frame = pd.DataFrame(
+        [
+            {"method": "metacard", "variant": v, "env": "button-press", "suite": "metaworld-ml1", "seed": 0,
+             "eval/test/success_rate": test, "eval/train/success_rate": 0.5}
+            for v, test in (("default", 0.9), ("no-lcard", 0.6))
+        ]
+    )  # fmt: skip
+    for interval in ("t", "bootstrap"):  # a bootstrap of one value per arm would print [-30.00, -30.00]
+        table = build_ablation(frame, interval=interval)
+        assert [c.text for c in table.rows[1].cells] == ["+0.00 (n=1)", "-30.00 (n=1)"]
+        assert table.rows[1].cells[1].value == pytest.approx(-30.0)
+        assert "(n=1): an arm of one seed, no interval" in table.caption
+
+
+def test_welch_interval_matches_scipys_welch_test() -> None:
+    x, y = [0.0, 1.0, 5.0], [2.0, 2.5, 9.0, 4.0]
+    expected = stats.ttest_ind(y, x, equal_var=False).confidence_interval(0.9)  # of mean(y) - mean(x)
+    assert welch_interval(x, y, alpha=0.1) == pytest.approx((expected.low, expected.high))
+    assert welch_interval([1.0, 1.0], [3.0, 3.0, 3.0]) == (2.0, 2.0)
+    with pytest.raises(ValueError, match="two or more values per arm"):
+        welch_interval([1.0], [2.0, 3.0])
 
 
 def test_difference_of_means_interval_is_exact_for_constant_arms_and_moves_with_a_shift() -> None:
@@ -403,3 +435,14 @@ def test_each_suite_is_scored_by_the_metric_it_is_tuned_by() -> None:
         kind = suite_kind(env)
         assert f"eval/test/{score_spec(kind).metric}" == OBJECTIVE_METRIC[kind], env
     assert score_spec("toy").metric == "return"  # point-robot: Table 1 once showed its success rate
+
+
+def test_cli_interval_chooses_the_ablation_intervals(store: str, tmp_path: Path) -> None:
+    arguments = ["--experiment", EXPERIMENT, "--budget", "small", "--envs", "door-close", "--methods", "metacard"]
+    for interval, drawn in (("t", "95% Student-t interval"), ("bootstrap", "95% percentile bootstrap interval (100")):
+        out = tmp_path / interval
+        options = ["--out", str(out), "--reps", "100", "--interval", interval]
+        assert main(["table", "--tracking-uri", store, *options, *arguments]) == 0
+        assert drawn in (out / "ablation.md").read_text(encoding="utf-8")
+    with pytest.raises(SystemExit):
+        main(["table", "--tracking-uri", store, "--interval", "bca"])

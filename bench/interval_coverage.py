@@ -1,0 +1,69 @@
+"""How often the ablation table's 95 % intervals hold the true difference, at the seed counts of a CPU study.
+
+    python bench/interval_coverage.py [--trials N] [--reps R] [--seed S]
+
+Simulates ``trials`` ablations per (seed count n, data shape): paired per-seed differences (one seed fixes
+both arms) and two independent arms, and prints, for each interval the ablation table can draw
+(``reports.stats``: percentile bootstrap of the mean over seeds, Student t for paired differences, Welch t
+for independent arms), the fraction of trials whose interval contains the true difference of means, and
+the median width. Data shapes: normal; a skewed one (log-normal, σ = 1, the spread of a learning run's
+final return over seeds); and a bounded success rate (the mean over 10 test tasks of Bernoulli(0.3)).
+A well-calibrated 95 % interval covers 0.95. Figures are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+try:
+    from reports.stats import difference_of_means_ci, stratified_bootstrap_ci, t_interval, welch_interval
+except ModuleNotFoundError:  # run from a checkout without an installed package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from reports.stats import difference_of_means_ci, stratified_bootstrap_ci, t_interval, welch_interval
+
+Draw = Callable[[np.random.Generator, int], np.ndarray]
+SHAPES: dict[str, tuple[Draw, float]] = {  # name -> (draw n values, their true mean)
+    "normal": (lambda rng, n: rng.normal(0.0, 1.0, n), 0.0),
+    "log-normal": (lambda rng, n: rng.lognormal(0.0, 1.0, n), float(np.exp(0.5))),
+    "success of 10 tasks": (lambda rng, n: rng.binomial(10, 0.3, n) / 10.0, 0.3),
+}
+
+
+def coverage(intervals: list[tuple[float, float]], truth: float) -> tuple[float, float]:
+    lows, highs = np.array(intervals).T
+    return float(np.mean((lows <= truth) & (truth <= highs))), float(np.median(highs - lows))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=1000)
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples, as the table's default")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[2, 3, 5, 10], help="seed counts n to simulate")
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    print(f"{args.trials} simulated ablations per row, 95 % intervals; coverage (median width)")
+    print(f"{'data':<20} {'n':>3}  {'paired bootstrap':>18} {'paired t':>16}  {'indep. bootstrap':>18} {'Welch t':>16}")
+    for name, (draw, _) in SHAPES.items():
+        for n in args.seeds:
+            paired_boot, paired_t, indep_boot, welch = [], [], [], []
+            for trial in range(args.trials):
+                diffs = draw(rng, n) - SHAPES[name][1]  # paired differences of true mean 0
+                paired_boot.append(stratified_bootstrap_ci(diffs[:, None], np.mean, args.reps, seed=trial))
+                _, low, high = t_interval(diffs[:, None])
+                paired_t.append((float(low[0]), float(high[0])))
+                x, y = draw(rng, n), draw(rng, n)  # two arms of one distribution: true difference 0
+                indep_boot.append(difference_of_means_ci(x, y, args.reps, seed=trial))
+                welch.append(welch_interval(x, y))
+            cells = [coverage(c, 0.0) for c in (paired_boot, paired_t, indep_boot, welch)]
+            text = [f"{cov:.3f} ({width:5.2f})" for cov, width in cells]
+            print(f"{name:<20} {n:>3}  {text[0]:>18} {text[1]:>16}  {text[2]:>18} {text[3]:>16}")
+
+
+if __name__ == "__main__":
+    main()

@@ -104,8 +104,8 @@ def _difference(
             low, high = stratified_bootstrap_ci(diffs, np.mean, reps, alpha, seed)
         return Difference(float(diffs.mean()), (low, high), len(common))
     delta = float(arm.mean() - default.mean())
-    if min(arm.size, default.size) < 2:
-        return Difference(delta, None, 0)
+    if min(arm.size, default.size) < 2:  # no spread to draw from; one seed run by both arms is still a pair
+        return Difference(delta, None, int(arm.size == default.size == len(common) == 1))
     x, y = default.to_numpy(), arm.to_numpy()
     bounds = welch_interval(x, y, alpha) if interval == "t" else difference_of_means_ci(x, y, reps, alpha, seed)
     return Difference(delta, bounds, 0)

@@ -316,6 +316,10 @@ def test_an_arm_of_one_seed_shows_its_difference_without_an_interval() -> None:
         assert [c.text for c in table.rows[1].cells] == ["+0.00 (n=1)", "-30.00 (n=1)"]
         assert table.rows[1].cells[1].value == pytest.approx(-30.0)
         assert "(n=1): an arm of one seed, no interval" in table.caption
+        assert table.notes == ("Seeds per arm: MetaCARD: 1; MetaCARD (w/o L_CARD): 1, paired on 1.",)
+    other_seed = build_ablation(frame.assign(seed=[0, 1]))  # the arms ran different seeds
+    assert other_seed.rows[1].cells[1].text == "-30.00 (n=1)"
+    assert other_seed.notes == ("Seeds per arm: MetaCARD: 1; MetaCARD (w/o L_CARD): 1, independent.",)
 
 
 def test_welch_interval_matches_scipys_welch_test() -> None:

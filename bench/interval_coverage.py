@@ -49,11 +49,11 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     print(f"{args.trials} simulated ablations per row, 95 % intervals; coverage (median width)")
     print(f"{'data':<20} {'n':>3}  {'paired bootstrap':>18} {'paired t':>16}  {'indep. bootstrap':>18} {'Welch t':>16}")
-    for name, (draw, _) in SHAPES.items():
+    for name, (draw, mean) in SHAPES.items():
         for n in args.seeds:
             paired_boot, paired_t, indep_boot, welch = [], [], [], []
             for trial in range(args.trials):
-                diffs = draw(rng, n) - SHAPES[name][1]  # paired differences of true mean 0
+                diffs = draw(rng, n) - mean  # paired differences of true mean 0
                 paired_boot.append(stratified_bootstrap_ci(diffs[:, None], np.mean, args.reps, seed=trial))
                 _, low, high = t_interval(diffs[:, None])
                 paired_t.append((float(low[0]), float(high[0])))

@@ -79,8 +79,8 @@ def _arm(frame: pd.DataFrame, variant: str, env: str, spec: ScoreSpec, split: st
 
 @dataclass(frozen=True)
 class Difference:
-    """``variant − default`` and its interval (None: an arm's spread rests on fewer than two values), with
-    the number of seeds it was paired on (0: independent arms)."""
+    """``variant − default`` and its interval (None: an arm of one seed, whose spread is unknown), with
+    the number of seeds it was paired on (0: independent arms; 1: both arms ran one and the same seed)."""
 
     delta: float
     interval: tuple[float, float] | None

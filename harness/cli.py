@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from harness.budgets import BUDGETS
-from harness.diagnostics import verdict
+from harness.diagnostics import collapse_hint, verdict
 
 STUDIES = ("paper_table", "ablation", "tsne")  # harness.study.STUDY_NAMES, without its imports at parse time
 
@@ -371,8 +371,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"{prefix}finished: MLflow run {out.run_id} in {opts.tracking_uri}")
         for k, v in sorted(summary.items()):
             print(f"  {k} = {v:.4f}")
-        hint = verdict(out.metrics)
-        if hint:
+        hints = [verdict(out.metrics)]
+        if "eval/test/success_rate" in out.metrics:
+            from harness.tracking import metric_history
+
+            hints.append(collapse_hint(metric_history(opts.tracking_uri, out.run_id, "eval/test/success_rate")))
+        for hint in filter(None, hints):
             smoke = cfg.budget == "smoke"
             expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
             print(f"hint: {hint} (docs/metrics.md, Diagnostics{expected})")

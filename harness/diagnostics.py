@@ -102,3 +102,25 @@ def verdict(metrics: Mapping[str, float]) -> str | None:
     if q is not None and g is not None and np.isfinite(g) and (q > 10 * max(abs(g), 1.0) or (g > 1 and q < g / 10)):
         hints.append(f"Q far from returns (mean Q {q:.1f} vs replayed discounted return {g:.1f})")
     return "; ".join(hints) if hints else None
+
+
+def collapse_hint(history: Sequence[tuple[int, float]], name: str = "test success") -> str | None:
+    """A one-line hint when a success curve rose and then fell back, else None.
+
+    ``history`` is the run's (env step, success rate) evaluations in order. Flagged when the best
+    evaluation reached at least 0.5, came before the last two, and the mean of the last two (the
+    figure #12's targets read) is at most half of it: the run learned the task and lost it, which the
+    last iteration's diagnostics alone (`verdict`) cannot show. Measured on PEARL faucet-close at
+    small (docs/budgets.md): 1.0 at 45k env steps, 0.05 over the last two evaluations.
+    """
+    if len(history) < 3:
+        return None
+    values = [v for _, v in history]
+    best = int(np.argmax(values))
+    end = float(np.mean(values[-2:]))
+    if values[best] < 0.5 or best >= len(values) - 2 or end > values[best] / 2:
+        return None
+    return (
+        f"{name} fell from {values[best]:.2f} at {history[best][0]:,} env steps to {end:.2f}"
+        " over the last two evaluations (learned, then lost)"
+    )

@@ -206,6 +206,12 @@ def open_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str]:
         lock.release()
 
 
+def metric_history(uri: str, run_id: str, key: str) -> list[tuple[int, float]]:
+    """A finished run's (step, value) of metric ``key`` in step order (empty where it was never logged)."""
+    history = MlflowClient(tracking_uri=uri).get_metric_history(run_id, key)
+    return sorted((m.step, m.value) for m in history)
+
+
 def _create_or_get(client: MlflowClient, uri: str, experiment: str, attempts: int = 5) -> str:
     for attempt in range(attempts):
         exp = client.get_experiment_by_name(experiment)

@@ -10,9 +10,17 @@ import torch
 
 from harness.collect import rollout
 from harness.config import resolve
-from harness.diagnostics import ReplayReturn, log_pi_above_uniform, reduce_episode, returns_to_go, verdict
+from harness.diagnostics import (
+    ReplayReturn,
+    collapse_hint,
+    log_pi_above_uniform,
+    reduce_episode,
+    returns_to_go,
+    verdict,
+)
 from harness.protocol import eval_metrics, evaluate
 from harness.suites import make_suite
+from harness.tracking import metric_history, open_experiment
 from harness.vec_env import VecMetaEnv
 from metacard.core.types import Belief
 
@@ -54,6 +62,36 @@ def test_episode_reductions_and_verdict() -> None:
     assert "Q far" in verdict({"train/q_mean": 5.0, "diag/replay_return": 100.0})  # Q stuck at its start
     # Q ≈ 4 G is what a learning critic shows on truncated returns (handle-press, small): no hint
     assert verdict({"diag/log_pi_above_uniform": 8.0, "train/q_mean": 460.0, "diag/replay_return": 119.0}) is None
+
+
+def _curve(values: list[float], every: int = 7_500) -> list[tuple[int, float]]:
+    return [(22_500 + i * every, v) for i, v in enumerate(values)]
+
+
+def test_collapse_hint_flags_a_learned_then_lost_success_curve() -> None:
+    # PEARL faucet-close at small, seed 0 (docs/budgets.md): 1.0 first at 45k, 0.1 and 0.0 at the end
+    pearl = _curve([0.0, 0.8, 0.9, 1.0, 1.0, 1.0, 1.0, 0.9, 0.8, 0.7, 0.2, 0.3, 0.1, 0.0])
+    assert collapse_hint(pearl) == (
+        "test success fell from 1.00 at 45,000 env steps to 0.05 over the last two evaluations (learned, then lost)"
+    )
+    # MetaCARD button-press at small: a dip mid-run, 1.0 at the end — no hint
+    assert collapse_hint(_curve([0.1, 0.8, 0.8, 0.0, 0.2, 1.0, 1.0, 1.0, 1.0, 0.9, 1.0, 1.0])) is None
+    assert collapse_hint(_curve([0.0, 0.4, 0.1, 0.0])) is None  # never reached 0.5
+    assert collapse_hint(_curve([0.0, 0.8, 0.5, 0.4])) is None  # 0.45 is more than half of 0.8
+    assert collapse_hint(_curve([0.0, 0.8, 0.3, 0.5])) == (
+        "test success fell from 0.80 at 30,000 env steps to 0.40 over the last two evaluations (learned, then lost)"
+    )
+    assert collapse_hint(_curve([0.0, 0.2, 1.0, 0.0])) is None  # the peak is one of the last two
+    assert collapse_hint(_curve([1.0, 0.0])) is None  # too short to call
+
+
+def test_metric_history_reads_a_finished_runs_curve_in_step_order(mlflow_uri: str) -> None:
+    client, experiment_id = open_experiment(mlflow_uri, "history")
+    run_id = client.create_run(experiment_id).info.run_id
+    for step, value in [(30_000, 0.8), (15_000, 0.0), (45_000, 0.1)]:
+        client.log_metric(run_id, "eval/test/success_rate", value, step=step)
+    assert metric_history(mlflow_uri, run_id, "eval/test/success_rate") == [(15_000, 0.0), (30_000, 0.8), (45_000, 0.1)]
+    assert metric_history(mlflow_uri, run_id, "eval/test/return") == []
 
 
 class _Uniform:

@@ -26,6 +26,7 @@ import pandas as pd
 
 from reports.collect import metric_key
 from reports.labels import (
+    DEFAULT_INTERVAL,
     DEFAULT_VARIANT,
     INTERVALS,
     PAPER_ENV_ORDER,
@@ -144,7 +145,7 @@ def build_ablation(
     seed: int = 0,
     decimals: int = 2,
     score: Score = "final",
-    interval: Interval = "t",
+    interval: Interval = DEFAULT_INTERVAL,
 ) -> Table:
     """The ablation table of ``method`` on ``envs`` (default: ``ablation_envs``) for ``score``, differences
     with ``interval`` intervals (``reps``/``seed``: the bootstrap's resamples and seed).

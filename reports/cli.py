@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from reports.errors import ReportInputError
-from reports.labels import INTERVALS, KINDS
+from reports.labels import DEFAULT_INTERVAL, INTERVALS, KINDS
 
 EXIT_BAD_INPUT = 2
 
@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     table.add_argument("--envs", nargs="+", metavar="E", help="only these env tags, in this column order")
     table.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     table.add_argument("--bootstrap-seed", type=int, default=0)
-    table.add_argument("--interval", choices=INTERVALS, default="t",
+    table.add_argument("--interval", choices=INTERVALS, default=DEFAULT_INTERVAL,
                        help="ablation.md's intervals of variant − default: Student/Welch t (default: calibrated at "
                             "2-5 seeds) or percentile bootstrap (bench/interval_coverage.py)")  # fmt: skip
 

@@ -68,6 +68,8 @@ Interval = Literal["t", "bootstrap"]
 INTERVALS: tuple[Interval, ...] = ("t", "bootstrap")
 """How ``ablation.md`` draws the interval of a difference variant − default (``reports.ablation``):
 Student/Welch t, or the percentile bootstrap."""
+DEFAULT_INTERVAL: Interval = "t"
+"""Student/Welch t: calibrated at 2–5 seeds (bench/interval_coverage.py)."""
 
 SUITE_SHORT_NAMES: dict[str, str] = {"metaworld-ml1": "ml1", "mujoco": "mujoco", "toy": "toy"}
 """Short suite names used in file names (``curves_ml1.png``); other suites keep their tag."""

@@ -23,6 +23,7 @@ from reports.ablation import ablation_envs, build_ablation
 from reports.collect import download_artifact, filter_runs, load_curves, load_runs, resolve_duplicates
 from reports.errors import ReportInputError
 from reports.labels import (
+    DEFAULT_INTERVAL,
     DEFAULT_VARIANT,
     PAPER_METHOD_ORDER,
     SUITE_SHORT_NAMES,
@@ -116,7 +117,7 @@ def render_all(
     seed: int = 0,
     kinds: Sequence[str] | None = ("run",),
     notify: Notify | None = print_note,
-    interval: Interval = "t",
+    interval: Interval = DEFAULT_INTERVAL,
 ) -> dict[str, Path]:
     """Write every table and figure the selected runs support into ``out_dir``:
     ``table1.{md,tex,html}``; ``aggregate.md`` (one section per success-scored suite, one per

@@ -379,7 +379,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         for hint in filter(None, hints):
             smoke = cfg.budget == "smoke"
             expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
-            print(f"hint: {hint} (docs/metrics.md, Diagnostics{expected})")
+            print(f"{prefix}hint: {hint} (docs/metrics.md, Diagnostics{expected})")
     return 0
 
 

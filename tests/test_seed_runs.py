@@ -110,7 +110,7 @@ def test_seeds_resuming_from_different_iterations_train_in_groups(mlflow_uri: st
         _assert_same_numbers(mlflow_uri, out.run_id, alone.run_id)
 
 
-def test_cli_seeds_makes_one_run_per_seed_and_refuses_a_repeated_seed(
+def test_cli_seeds_makes_one_run_per_seed_prints_each_seeds_hint_and_refuses_a_repeated_seed(
     mlflow_uri: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     base = ["run", "--env", ENV, "--budget", "smoke", "--tracking-uri", mlflow_uri, "--no-progress"]
@@ -118,5 +118,10 @@ def test_cli_seeds_makes_one_run_per_seed_and_refuses_a_repeated_seed(
     assert main([*base, "--method", "sac", "--seeds", "3", "4"]) == 0
     out = capsys.readouterr().out
     assert "seed 3: finished: MLflow run" in out and "seed 4: finished: MLflow run" in out
+    # one iteration leaves the policy near-uniform: each seed's verdict is printed under its own name,
+    # marked as expected at smoke (harness.diagnostics.verdict, docs/metrics.md)
+    hints = [line for line in out.splitlines() if "hint:" in line]
+    assert [line.split(":")[0] for line in hints] == ["seed 3", "seed 4"]
+    assert all("policy still near-uniform" in h and "expected at the smoke budget" in h for h in hints)
     assert main([*base, "--method", "sac", "--seeds", "3", "3"]) == 2
     assert "each seed once" in capsys.readouterr().err

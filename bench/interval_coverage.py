@@ -31,7 +31,7 @@ try:
     from reports.stats import difference_of_means_ci, iqm, stratified_bootstrap_ci, t_interval, welch_interval
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from reports.stats import difference_of_means_ci, stratified_bootstrap_ci, t_interval, welch_interval
+    from reports.stats import difference_of_means_ci, iqm, stratified_bootstrap_ci, t_interval, welch_interval
 
 Draw = Callable[[np.random.Generator, int], np.ndarray]
 SHAPES: dict[str, tuple[Draw, float]] = {  # name -> (draw n values, their true mean)

@@ -104,8 +104,8 @@ def verdict(metrics: Mapping[str, float]) -> str | None:
     return "; ".join(hints) if hints else None
 
 
-def collapse_hint(history: Sequence[tuple[int, float]], name: str = "test success") -> str | None:
-    """A one-line hint when a success curve rose and then fell back, else None.
+def collapse_hint(history: Sequence[tuple[int, float]]) -> str | None:
+    """A one-line hint when the test-success curve rose and then fell back, else None.
 
     ``history`` is the run's (env step, success rate) evaluations in order. Flagged when the best
     evaluation reached at least 0.5, came before the last two, and the mean of the last two (the
@@ -121,6 +121,6 @@ def collapse_hint(history: Sequence[tuple[int, float]], name: str = "test succes
     if values[best] < 0.5 or best >= len(values) - 2 or end > values[best] / 2:
         return None
     return (
-        f"{name} fell from {values[best]:.2f} at {history[best][0]:,} env steps to {end:.2f}"
+        f"test success fell from {values[best]:.2f} at {history[best][0]:,} env steps to {end:.2f}"
         " over the last two evaluations (learned, then lost)"
     )

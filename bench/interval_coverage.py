@@ -100,7 +100,8 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     for k, name in enumerate(args.tables):
-        print("" if k == 0 else "\n", end="")
+        if k:
+            print()  # a blank line between tables
         TABLES[name](args, rng)
 
 

@@ -21,7 +21,8 @@ seed each per call), against the one-seed reference; bench/seed_batch.py sweeps 
 
 On-policy (rl2, varibad, fp32 only): one ``learn(trials, num_epochs, num_minibatches)`` on a random
 `TrialBatch` of the budget's shapes (``schedule.num_tasks`` trials of ``episodes_per_trial``
-episodes at the horizon), seconds per call and per PPO epoch (variBAD's include its VAE updates).
+episodes at the horizon), seconds per call and per PPO epoch (variBAD's include its VAE updates);
+with ``--seeds K`` one call learns all K seeds.
 
 Figures are printed, never asserted. On a shared machine read the process-CPU rates.
 """
@@ -389,45 +390,51 @@ def sac_row(r: SACResult, pearl: Timer | None, device: torch.device, precision: 
 
 
 def random_trials(
-    num_trials: int, episodes: int, horizon: int, obs_dim: int, act_dim: int, device: torch.device
+    num_trials: int,
+    episodes: int,
+    horizon: int,
+    obs_dim: int,
+    act_dim: int,
+    device: torch.device,
+    seeds: int = 1,
 ) -> TrialBatch:
-    """``num_trials`` full-length trials of ``episodes`` episodes at ``horizon`` steps: [E, L, *] with
-    L = episodes · horizon, every step real (mask 1), an episode end every ``horizon`` steps."""
+    """``num_trials`` full-length trials per seed of ``episodes`` episodes at ``horizon`` steps:
+    [K, E, L, *] (the `TrialBatch` layout) with L = episodes · horizon, every step real (mask 1), an
+    episode end every ``horizon`` steps."""
     gen = torch_stream(0, "bench_trials", device)
-    e, n = num_trials, episodes * horizon
+    k, e, n = seeds, num_trials, episodes * horizon
 
     def normal(*shape: int) -> Tensor:
         return torch.randn(shape, generator=gen, device=device)
 
-    raw_act = normal(e, n, act_dim)
-    episode_end = torch.zeros(e, n, device=device)
-    episode_end[:, horizon - 1 :: horizon] = 1.0
+    raw_act = normal(k, e, n, act_dim)
+    episode_end = torch.zeros(k, e, n, device=device)
+    episode_end[..., horizon - 1 :: horizon] = 1.0
     return TrialBatch(
-        obs=normal(e, n, obs_dim),
+        obs=normal(k, e, n, obs_dim),
         act=raw_act.clamp(-1.0, 1.0),
         raw_act=raw_act,
-        rew=normal(e, n),
-        next_obs=normal(e, n, obs_dim),
-        terminated=torch.zeros(e, n, device=device),
+        rew=normal(k, e, n),
+        next_obs=normal(k, e, n, obs_dim),
+        terminated=torch.zeros(k, e, n, device=device),
         episode_end=episode_end,
-        mask=torch.ones(e, n, device=device),
+        mask=torch.ones(k, e, n, device=device),
     )
 
 
 def bench_onpolicy(
-    method: str, env: str, budget: str, dims: DimsCache, device: torch.device, calls: int
+    method: str, env: str, budget: str, dims: DimsCache, device: torch.device, calls: int, seeds: int = 1
 ) -> tuple[str, int, int, int, int, Timer]:
     overrides = {"algo.precollect_frames": 0} if method == "varibad" else {}  # time real PPO + VAE updates
     cfg = resolve(method, env, budget=budget, overrides=overrides)
     obs_dim, act_dim = dims(env, cfg.suite)
     sch = cfg.schedule
-    seed_torch_init(0)
-    agent = get_method(method).build(cfg.algo, obs_dim, act_dim, torch_stream(0, "train", device))
-    trials = random_trials(sch.num_tasks, sch.episodes_per_trial, cfg.horizon, obs_dim, act_dim, device)
+    agent = get_method(method).build_seeds(cfg.algo, obs_dim, act_dim, range(seeds), device)
+    trials = random_trials(sch.num_tasks, sch.episodes_per_trial, cfg.horizon, obs_dim, act_dim, device, seeds)
     agent.learn(trials, sch.num_epochs, sch.num_minibatches)  # warm-up (and variBAD's first VAE batch)
-    timer = Timer()
+    timer = Timer()  # per call: with K seeds one call learns all of them
     timer.time(lambda _: agent.learn(trials, sch.num_epochs, sch.num_minibatches), calls, device)
-    return method, sch.num_tasks, trials.obs.shape[1], sch.num_epochs, sch.num_minibatches, timer
+    return method, sch.num_tasks, trials.obs.shape[2], sch.num_epochs, sch.num_minibatches, timer
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -447,7 +454,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--learn-calls", type=int, default=None, help="timed on-policy learn calls (default 3)")
     parser.add_argument("--quick", action="store_true", help="a few steps each (a check that runs, not a figure)")
-    parser.add_argument("--seeds", type=int, default=1, help="SAC family: seeds trained together in one agent")
+    parser.add_argument("--seeds", type=int, default=1, help="seeds trained together in one agent")
     args = parser.parse_args(argv)
     try:
         device = resolve_device(args.device)
@@ -496,7 +503,9 @@ def main(argv: list[str] | None = None) -> None:
         for budget in args.budgets:
             for method in on_policy:
                 try:
-                    name, e, length, epochs, minib, t = bench_onpolicy(method, args.env, budget, dims, device, calls)
+                    name, e, length, epochs, minib, t = bench_onpolicy(
+                        method, args.env, budget, dims, device, calls, args.seeds
+                    )
                 except Exception as err:
                     failed(method, budget, err)
                     continue

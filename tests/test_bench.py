@@ -8,6 +8,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 _spec = importlib.util.spec_from_file_location("grad_steps", Path(__file__).parents[1] / "bench" / "grad_steps.py")
@@ -55,3 +56,22 @@ def test_reference_target_value_moves_by_tau_towards_the_stepped_value_network()
     ):
         torch.testing.assert_close(now, (1 - SIZES.tau) * before + SIZES.tau * source)
         assert not torch.equal(now, before)
+
+
+def test_on_policy_bench_trials_have_the_trial_batch_layout():
+    trials = grad_steps.random_trials(3, 2, 5, SIZES.obs_dim, SIZES.act_dim, CPU, seeds=2)
+    assert trials.obs.shape == (2, 3, 10, SIZES.obs_dim) and trials.raw_act.shape == (2, 3, 10, SIZES.act_dim)
+    assert trials.rew.shape == trials.mask.shape == (2, 3, 10)
+    assert trials.episode_end.sum(-1).eq(2).all() and trials.episode_end[..., 4::5].eq(1).all()
+    assert trials.act.abs().max() <= 1.0 < trials.raw_act.abs().max()
+
+
+@pytest.mark.parametrize("method", ["rl2", "varibad"])
+def test_on_policy_bench_times_a_learn_call_of_every_seed(method: str):
+    # the bench once built trials without the seed axis and every on-policy row failed
+    dims = grad_steps.DimsCache(None, None)
+    name, trials, length, epochs, _, timer = grad_steps.bench_onpolicy(method, "point-robot", "smoke", dims, CPU, 1, 2)
+    cfg = grad_steps.resolve(method, "point-robot", budget="smoke")
+    assert (name, trials, epochs) == (method, cfg.schedule.num_tasks, cfg.schedule.num_epochs)
+    assert length == cfg.schedule.episodes_per_trial * cfg.horizon
+    assert timer.steps == 1 and timer.wall > 0

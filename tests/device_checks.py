@@ -1,8 +1,9 @@
 """Checks of the device contract (docs/device.md) that need no GPU, shared by the method tests.
 
 - `host_reads`: calls of the Tensor methods that read a value back to the host, made from project code;
-- `default_device_meta`: torch's default device set to meta, so a tensor made without ``device=``
-  becomes a meta tensor and fails once mixed with the run's CPU tensors;
+- `default_device_meta`: the default device of tensor factories called from project code set to meta,
+  so a tensor the project makes without ``device=`` becomes a meta tensor and fails once mixed with
+  the run's CPU tensors;
 - `count_host_copies`: ``torch.as_tensor`` calls on numpy data from project code (host→device copies).
 """
 
@@ -16,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
+from torch.utils._device import _device_constructors
 
 PROJECT = tuple(str(Path(__file__).resolve().parents[1] / d) for d in ("metacard", "baselines", "harness"))
 HOST_READS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
@@ -52,13 +55,22 @@ def host_reads() -> Iterator[list[str]]:
                 setattr(torch.Tensor, name, original)
 
 
+class _ProjectFactoriesOnMeta(TorchFunctionMode):
+    """torch's default-device mode (`torch.set_default_device`) for tensor factories called from project
+    code only: torch's own internals (e.g. Adam's step counter, which torch 2.11 makes without a device)
+    are torch's business on every device, and would otherwise fail this check under older torch."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _device_constructors() and kwargs.get("device") is None and _from_project(1):
+            kwargs["device"] = "meta"
+        return func(*args, **kwargs)
+
+
 @contextmanager
 def default_device_meta() -> Iterator[None]:
-    torch.set_default_device("meta")
-    try:
+    with _ProjectFactoriesOnMeta():
         yield
-    finally:
-        torch.set_default_device(None)
 
 
 @contextmanager

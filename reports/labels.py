@@ -42,7 +42,8 @@ ML1_ENVS: tuple[str, ...] = (
     "handle-press",
     "plate-slide-back",
 )
-"""The 8 ML1 tasks in the paper's column order (Table 1, Fig. 2)."""
+"""The 8 ML1 tasks in the paper's column order (Table 1, Fig. 2). A copy of `harness.suites.ML1_ENVS`, which
+reports may not import; tests/test_reports_imports.py keeps the two (and the MuJoCo lists) equal."""
 
 MUJOCO_ENVS: tuple[str, ...] = (
     "half-cheetah-dir",

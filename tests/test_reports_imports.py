@@ -29,3 +29,13 @@ def test_reports_imports_only_the_scientific_stack_and_mlflow() -> None:
         for root in _imported_roots(path) - ALLOWED - set(sys.stdlib_module_names)
     }
     assert not foreign
+
+
+def test_the_paper_task_lists_of_reports_are_the_harness_suites() -> None:
+    # reports cannot import harness.suites, so it keeps its own copy of the paper's task order: one
+    # list edited without the other would put a task in the wrong table or drop it to "unknown"
+    from harness.suites import ML1_ENVS, MUJOCO_ENVS
+    from reports import labels
+
+    assert labels.ML1_ENVS == ML1_ENVS
+    assert labels.MUJOCO_ENVS == MUJOCO_ENVS

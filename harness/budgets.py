@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 from harness.protocol import ProtocolConfig
 from harness.schedule import OffPolicySchedule, OnPolicySchedule
-from harness.suites import ML1_ENVS, TOY_ENVS, SuiteOptions, task_changes
+from harness.suites import ML1_TASKS, TOY_ENVS, SuiteOptions, task_changes
 from metacard.core.config import with_overrides
 
 Budget = Literal["smoke", "small", "paper"]
@@ -62,7 +62,7 @@ VARIBAD = "varibad@57e1795:config/mujoco"
 GARAGE = "garage@2d594803:src/garage/examples/tf/rl2_ppo_metaworld_ml1_push.py"
 
 ENV_GROUPS: dict[str, tuple[str, ...]] = {
-    "ml1": ML1_ENVS,
+    "ml1": ML1_TASKS,
     "half-cheetah-dir": ("half-cheetah-dir",),
     "ant-goal": ("ant-goal",),
     # the mass/damping cheetahs have no reference config: they take walker's, the reference

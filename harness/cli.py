@@ -105,13 +105,13 @@ def _choices(values: Any) -> str:
 def _help_texts() -> dict[str, str]:
     """Help for the flags that name registered things, from the registries themselves."""
     from harness.registry import get_method, method_names
-    from harness.suites import ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
+    from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
 
     variants = {m: tuple(get_method(m).variants) for m in method_names()}
     several = "; ".join(f"{m}: {_choices(v)}" for m, v in variants.items() if len(v) > 1)
     return {
         "method": f"one of: {_choices(method_names())}",
-        "env": f"Meta-World ML1: {_choices(ML1_ENVS)}; MuJoCo: {_choices(MUJOCO_ENVS)}; toys: {_choices(TOY_ENVS)}",
+        "env": f"Meta-World ML1: {_choices(ML1_ENVS)}; ML1 controls: {_choices(ML1_CONTROL_ENVS)}; MuJoCo: {_choices(MUJOCO_ENVS)}; toys: {_choices(TOY_ENVS)}",
         "budget": f"one of: {_choices(BUDGETS)}",
         "variant": f"{several}; every other method: default",
     }
@@ -386,12 +386,14 @@ def _dispatch(args: argparse.Namespace) -> int:
 def _list() -> str:
     """``harness list``: methods with their variants, envs by suite, budgets."""
     from harness.registry import get_method, method_names
-    from harness.suites import ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
+    from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
 
     width = max(map(len, method_names()))
     lines = ["methods (variants):"]
     lines += [f"  {m:<{width}}  {' '.join(get_method(m).variants)}" for m in method_names()]
-    lines += ["envs:", f"  Meta-World ML1: {' '.join(ML1_ENVS)}", f"  MuJoCo: {' '.join(MUJOCO_ENVS)}"]
+    lines += ["envs:", f"  Meta-World ML1: {' '.join(ML1_ENVS)}"]
+    lines += [f"  ML1 controls (goal hidden from a memoryless policy): {' '.join(ML1_CONTROL_ENVS)}"]
+    lines += [f"  MuJoCo: {' '.join(MUJOCO_ENVS)}"]
     lines += [f"  toys: {' '.join(TOY_ENVS)}", f"budgets: {' '.join(BUDGETS)}"]
     return "\n".join(lines)
 

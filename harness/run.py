@@ -33,6 +33,7 @@ from harness.config import RunConfig
 from harness.locks import FileLock, LockBusy
 from harness.registry import get_method
 from harness.suites import make_suite, suite_kind
+from harness.provenance import provenance
 from harness.tracking import Tracker, git_sha
 from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json
@@ -92,6 +93,7 @@ def _tags(cfg: RunConfig) -> dict[str, str]:
         "config_hash": cfg.config_hash,
         "git_sha": git_sha(),
         "torch_threads": str(cfg.threads),
+        **provenance(),
     }
 
 
@@ -370,8 +372,11 @@ def _train(
     )
     last: list[dict[str, float]] = [{} for _ in cfgs]
     while trainer.iteration < sch.num_iterations:
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         logs = trainer.run_iteration(time.perf_counter)
+        spent = {"time/iteration_s": time.perf_counter() - wall0, "time/iteration_cpu_s": time.process_time() - cpu0}
         for tracker, log, seen in zip(trackers, logs, last, strict=True):
+            log.metrics.update(spent)  # the batch's wall and process-CPU time: K batched seeds share them
             tracker.log_metrics(log.metrics, log.env_steps)
             seen.update(log.metrics)
             if log.evals:

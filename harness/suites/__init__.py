@@ -23,6 +23,12 @@ ML1_ENVS = (
     "handle-press",
     "plate-slide-back",
 )
+ML1_CONTROL_ENVS = ("reach", "push")
+"""ML1 positive controls, not in the paper's Table 1: the goal is drawn independently of every object the
+observation shows, so a memoryless policy cannot know it and only task inference can (`harness.inference`,
+docs/environments.md). ``reach`` is the canonical ML1 task (MetaCURE's configs are written for it)."""
+ML1_TASKS = ML1_ENVS + ML1_CONTROL_ENVS
+"""Every ML1 task the harness builds: the paper's eight, then the controls."""
 MUJOCO_ENVS = (
     "half-cheetah-dir",
     "ant-goal",
@@ -32,7 +38,7 @@ MUJOCO_ENVS = (
     "half-cheetah-dir-damp",
 )
 TOY_ENVS = ("point-robot", "point-robot-wind", "two-armed-bandit")
-ALL_ENVS = ML1_ENVS + MUJOCO_ENVS + TOY_ENVS
+ALL_ENVS = ML1_TASKS + MUJOCO_ENVS + TOY_ENVS
 
 _DYNAMICS = ("half-cheetah-mass", "walker-rand-params", "point-robot-wind")
 _BOTH = ("half-cheetah-dir-mass", "half-cheetah-dir-damp")
@@ -41,7 +47,7 @@ _BOTH = ("half-cheetah-dir-mass", "half-cheetah-dir-damp")
 def suite_kind(name: str) -> Literal["metaworld-ml1", "mujoco", "toy"]:
     """Which suite an env belongs to, without building it."""
     check_env(name)
-    return "metaworld-ml1" if name in ML1_ENVS else "mujoco" if name in MUJOCO_ENVS else "toy"
+    return "metaworld-ml1" if name in ML1_TASKS else "mujoco" if name in MUJOCO_ENVS else "toy"
 
 
 def task_changes(name: str) -> Literal["reward", "dynamics", "both"]:
@@ -80,7 +86,7 @@ class SuiteOptions:
 
 
 def _builder(name: str) -> Callable[[str, int, SuiteOptions], TaskSuite]:
-    if name in ML1_ENVS:
+    if name in ML1_TASKS:
         from harness.suites.metaworld_ml1 import ML1Suite
 
         return ML1Suite
@@ -102,7 +108,7 @@ def make_suite(name: str, seed: int, options: SuiteOptions | None = None) -> Tas
     check_env(name)
     options = options or SuiteOptions()
     suite = _builder(name)(name, seed, options)
-    if options.observe_task and name not in ML1_ENVS:
+    if options.observe_task and name not in ML1_TASKS:
         from harness.suites.observed import TaskObservedSuite
 
         return TaskObservedSuite(suite)
@@ -111,7 +117,9 @@ def make_suite(name: str, seed: int, options: SuiteOptions | None = None) -> Tas
 
 __all__ = [
     "ALL_ENVS",
+    "ML1_CONTROL_ENVS",
     "ML1_ENVS",
+    "ML1_TASKS",
     "MUJOCO_ENVS",
     "TOY_ENVS",
     "MetaEnv",

@@ -111,7 +111,8 @@ def _help_texts() -> dict[str, str]:
     several = "; ".join(f"{m}: {_choices(v)}" for m, v in variants.items() if len(v) > 1)
     return {
         "method": f"one of: {_choices(method_names())}",
-        "env": f"Meta-World ML1: {_choices(ML1_ENVS)}; ML1 controls: {_choices(ML1_CONTROL_ENVS)}; MuJoCo: {_choices(MUJOCO_ENVS)}; toys: {_choices(TOY_ENVS)}",
+        "env": f"Meta-World ML1: {_choices(ML1_ENVS)}; ML1 controls: {_choices(ML1_CONTROL_ENVS)};"
+        f" MuJoCo: {_choices(MUJOCO_ENVS)}; toys: {_choices(TOY_ENVS)}",
         "budget": f"one of: {_choices(BUDGETS)}",
         "variant": f"{several}; every other method: default",
     }

@@ -31,9 +31,9 @@ from harness import checkpoint
 from harness.checkpoint import CheckpointError
 from harness.config import RunConfig
 from harness.locks import FileLock, LockBusy
+from harness.provenance import provenance
 from harness.registry import get_method
 from harness.suites import make_suite, suite_kind
-from harness.provenance import provenance
 from harness.tracking import Tracker, git_sha
 from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json

@@ -85,8 +85,15 @@ def _suite_and_protocol_rows(group: str) -> list[PaperValue]:
     if group == "ml1":
         return [
             PaperValue("suite.ml1_reward", "sparse", f"{METACURE}/metaworld-reach-pearl.json metaworld_sparse=1"),
-            # MetaCURE ran the July-2020 Meta-World, whose envs carry the v1 reward functions
-            PaperValue("suite.ml1_reward_version", "v1", "MetaCURE-Public@f00949e:launch_experiment_pearl.py (ML1 v1)"),
+            # MetaCURE ran the July-2020 Meta-World's v1 reward functions; on v3 envs they pay ≤ 0 on the scripted
+            # experts' success steps of 7 of the 10 ML1 tasks, so the gate keeps v2's, > 0 on all 10
+            PaperValue(
+                "suite.ml1_reward_version",
+                "v2",
+                "ours: MetaCURE-Public@f00949e:launch_experiment_pearl.py ran v1, ≤ 0 on v3 success steps"
+                " (docs/environments.md)",
+                reference="v1",
+            ),
             PaperValue("protocol.num_trials", 1, f"{METACURE}/metaworld-reach-pearl.json num_evals"),
         ]
     trials = {"half-cheetah-dir": ("cheetah-dir.json", 4), "ant-goal": ("ant-goal.json", 1)}
@@ -383,7 +390,7 @@ def _fmt(value: Any) -> str:
 
 def suite_options_for(budget: str, rows: tuple[PaperValue, ...] = ()) -> SuiteOptions:
     """ML1's reward below the paper budget: the dense v2 reward, the one that learns at small sizes
-    (docs/budgets.md); the paper budget takes MetaCURE's success-gated v1 reward (``rows``)."""
+    (docs/budgets.md); the paper budget takes MetaCURE's success gate on the v2 reward (``rows``)."""
     return with_overrides(SuiteOptions(), _section(rows, "suite.")) if budget == "paper" else SuiteOptions()
 
 

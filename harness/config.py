@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,6 +106,10 @@ def resolve(
         precision=precision,
     )
     cfg = with_overrides(cfg, overrides or {})
+    if kind == "metaworld-ml1" and cfg.suite.ml1_reward_version == "v1":
+        from harness.suites.metaworld_ml1 import V1_REWARD_WARNING
+
+        print(f"harness: warning: {V1_REWARD_WARNING}", file=sys.stderr)
     if (
         cfg.suite.horizon is not None
         and cfg.suite.horizon != horizon

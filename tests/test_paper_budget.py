@@ -94,7 +94,8 @@ def test_on_policy_schedules_are_per_method() -> None:
 
 def test_ml1_paper_budget_is_metacures_setup() -> None:
     cfg = resolve("pearl", "door-close", budget="paper")
-    assert (cfg.suite.ml1_reward, cfg.suite.ml1_reward_version, cfg.horizon) == ("sparse", "v1", 150)
+    # MetaCURE's success gate, on the v2 reward (its v1 pays <= 0 on v3 success steps: docs/environments.md)
+    assert (cfg.suite.ml1_reward, cfg.suite.ml1_reward_version, cfg.horizon) == ("sparse", "v2", 150)
     assert cfg.algo.sac.reward_scale == 5.0 and cfg.algo.data.context_size == 512
     s = cfg.schedule
     assert (s.num_initial_steps, s.num_steps_prior, s.num_steps_posterior, s.num_extra_rl_steps_posterior) == (

@@ -70,8 +70,8 @@ class SuiteOptions:
     ml1_reward: Literal["dense", "sparse"] = "dense"
     """ML1 only: Meta-World's dense reward, or MetaCURE's success-gated one (env reward on success steps, else 0)."""
     ml1_reward_version: Literal["v1", "v2"] = "v2"
-    """ML1 only: Meta-World's reward functions, v2 (default, in (0, 10)) or v1, the ones MetaCURE's
-    July-2020 Meta-World ran (the paper budget; docs/environments.md)."""
+    """ML1 only: Meta-World's reward functions, v2 (default and the paper budget's, in (0, 10)) or v1, the ones
+    MetaCURE's July-2020 Meta-World ran, which pay nothing on most v3 success steps (docs/environments.md)."""
     ml1_num_test_tasks: int = 10
     """ML1 only: how many of the 50 held-out test goals to use (MetaCURE uses the first 10)."""
     observe_task: bool = False

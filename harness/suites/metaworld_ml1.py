@@ -23,6 +23,13 @@ OBS_DIM = 39
 ACT_DIM = 4
 STEP_DIAGNOSTICS = ("obj_to_target", "near_object", "grasp_success")
 """Meta-World's own progress signals, reduced per eval episode (docs/metrics.md)."""
+V1_REWARD_WARNING = (
+    "suite.ml1_reward_version=v1: Meta-World's 2020 reward functions pay only while the fingers are within 0.05 m"
+    " of the object, which v3's scripted experts mostly are not when they succeed, so the success-gated reward is"
+    " <= 0 on some or all of their success steps on 7 of the 10 ML1 tasks (all of them on door-unlock,"
+    " button-press, handle-press and plate-slide-back); success is still v3's (docs/environments.md)"
+)
+"""Printed once per resolved run that asks for v1 on an ML1 task (`harness.config.resolve`)."""
 
 
 def _v3_name(name: str) -> str:
@@ -64,7 +71,9 @@ class ML1Env:
 
     ``reward_mode="sparse"`` keeps the env reward only on steps with ``info["success"]``
     (MetaCURE's ``metaworld_sparse``); ``"dense"`` is Meta-World's reward of the suite's
-    ``ml1_reward_version`` (v2: in (0, 10)), given to the env class at construction.
+    ``ml1_reward_version`` (v2: in [0, 10]), given to the env class at construction. Success and the
+    diagnostics are always v2's (Meta-World v3's default): the v1 reward functions redefine them on
+    some tasks (door-lock: a 3-D distance ≤ 0.02 m instead of the height; docs/environments.md).
     """
 
     obs_dim = OBS_DIM
@@ -90,6 +99,8 @@ class ML1Env:
 
     def step(self, action: np.ndarray) -> StepResult:
         obs, reward, terminated, truncated, info = self._env.step(action)
+        if self._env.reward_function_version == "v1" and not self._env._did_see_sim_exception:
+            info = self._v2_info(obs, action)
         success = float(info["success"])
         if self._sparse and success == 0.0:
             reward = 0.0
@@ -101,6 +112,14 @@ class ML1Env:
             success=success,
             diagnostics={k: float(info[k]) for k in STEP_DIAGNOSTICS if k in info},
         )
+
+    def _v2_info(self, obs: np.ndarray, action: np.ndarray) -> dict[str, Any]:
+        """Meta-World's v2 ``info`` of the state just stepped; the v2 reward branches only read the state."""
+        self._env.reward_function_version = "v2"
+        try:
+            return self._env.evaluate_state(obs, action)[1]
+        finally:
+            self._env.reward_function_version = "v1"
 
     def close(self) -> None:
         self._env.close()

@@ -80,3 +80,9 @@ def bench(session: nox.Session) -> None:
     session.run(PY, "bench/collect_speed.py", *quick, *device)
     session.run(PY, "bench/grad_steps.py", *args)
     session.run(PY, "bench/seed_batch.py", *quick, *device)
+
+
+@nox.session
+def results_page(session: nox.Session) -> None:
+    """docs/results.md from the committed results dataset (results/); ``-- --check`` only compares."""
+    session.run(PY, "-m", "reports", "page", *session.posargs)

@@ -148,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     p.add_argument("--version", action=_Version, help="print the package version and git commit, then exit")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{run,tune,study,list}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,tune,study,list,envs,reproduce}")
     r = sub.add_parser(
         "run",
         help="train and meta-test one method on one env",
@@ -203,12 +203,26 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_tune_parser(sub, texts)
     _add_study_parser(sub, texts)
+    _add_reproduce_parser(sub)
     sub.add_parser(
         "list",
         help="list methods (with their variants), envs and budgets",
         description="List the registered methods with their variants, the envs by suite, and the budgets.",
         epilog="examples:\n  harness list",
         formatter_class=_Formatter,
+    )
+    e = sub.add_parser(
+        "envs",
+        help="list the envs by suite; --inference: how much of each task the first observation reveals",
+        description="List the envs by suite. With --inference, measure on each ML1 and MuJoCo env how much of"
+        " its task parameter the first observation reveals (harness.inference, docs/environments.md).",
+        epilog="examples:\n  harness envs\n  harness envs --inference",
+        formatter_class=_Formatter,
+    )
+    e.add_argument(
+        "--inference",
+        action="store_true",
+        help="print the measured table (30 train tasks per env at seed 0; about a minute) instead of the names",
     )
     return p
 
@@ -328,9 +342,57 @@ def main(argv: list[str] | None = None) -> int:
             os.environ[SOURCE_ENV] = before
 
 
+def _add_reproduce_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="rerun a results file's exact config and compare it with the reference, evaluation by evaluation",
+        description="Rerun the run a results file records (the file is the only input) for its first N evaluations,"
+        " in memory, and print per evaluation and metric the reference value, the rerun's and their difference."
+        " Exit 0 when identical or within the stated tolerance, 1 when different, 2 on bad input.",
+        epilog="examples:\n  harness reproduce results/small/reach/sac/seed0.json --evals 1",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("file", type=Path, help="a results file (results/<budget>/<env>/<method>/seed<k>.json)")
+    p.add_argument("--evals", type=int, default=1, help="how many of the reference's evaluations to rerun")
+    p.add_argument("--device", default="cpu", help="cpu, auto, cuda or cuda:N")
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from harness.reproduce import DIFFERENT, IDENTICAL, compare, config_of, host_differences, report, rerun_evaluations
+    from reports.results import read_record
+
+    record = read_record(args.file)
+    available = len(record["evaluations"]["env_steps"])
+    if not 1 <= args.evals <= available:
+        raise ValueError(f"--evals must be in [1, {available}] for {args.file} ({available} evaluations)")
+    cfg = config_of(record)
+    print(f"harness: rerunning {record['command']} (config {cfg.config_hash}), {args.evals} evaluation(s)",
+          file=sys.stderr)  # fmt: skip
+    comparisons = compare(record, rerun_evaluations(cfg, args.evals, args.device))
+    verdict = report(record, comparisons, print)
+    diffs = host_differences(record)
+    where = f" (this machine differs: {'; '.join(diffs)})" if diffs else " (same CPU model and library versions)"
+    wrong = sorted({f"{c.metric} at evaluation {c.evaluation}" for c in comparisons if c.verdict == DIFFERENT})
+    named = f": {', '.join(wrong[:4])}{' …' if len(wrong) > 4 else ''}" if wrong else ""
+    tol = "" if verdict == IDENTICAL else " (relative tolerance 1e-6)"
+    print(f"{verdict}{tol}{named}{where}")
+    return 1 if verdict == DIFFERENT else 0
+
+
 def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "reproduce":
+        return _reproduce(args)
     if args.command == "list":
         print(_list())
+        return 0
+    if args.command == "envs":
+        from harness.inference import inference_table, measure_all
+
+        if args.inference:
+            print(inference_table(measure_all()))
+        else:
+            names = _list()  # its envs section, without the methods and budgets
+            print(names[names.index("envs:") : names.index("\nbudgets:")])
         return 0
     from harness.tracking import check_uri, default_tracking_uri
 

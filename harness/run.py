@@ -131,13 +131,7 @@ def run_seeds(cfgs: Sequence[RunConfig], opts: RunOptions) -> list[RunOutcome]:
     """
     _check_batchable(cfgs)
     device = resolve_device(opts.device)  # an unavailable device fails here, before the store is touched
-    cfg = cfgs[0]
-    torch.set_num_threads(cfg.threads)
-    if device.type == "cpu":
-        torch.use_deterministic_algorithms(True)
-    else:  # CUDA: same seed, close numbers; bit-identity would cost cuBLAS workspaces and slow scatter kernels
-        torch.use_deterministic_algorithms(False)
-    configure_matmul(device, cfg.precision)
+    configure_torch(cfgs[0], device)
     trackers = [Tracker(opts.tracking_uri, opts.experiment) for _ in cfgs]
     outcomes: dict[int, RunOutcome] = {}
     for i, (c, tracker) in enumerate(zip(cfgs, trackers, strict=True)):
@@ -153,6 +147,26 @@ def run_seeds(cfgs: Sequence[RunConfig], opts: RunOptions) -> list[RunOutcome]:
         for lock in locks:
             lock.release()
     return [outcomes[i] for i in range(len(cfgs))]
+
+
+def configure_torch(cfg: RunConfig, device: torch.device) -> None:
+    """Threads, determinism and matmul precision of a run on ``device``."""
+    torch.set_num_threads(cfg.threads)
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
+    else:  # CUDA: same seed, close numbers; bit-identity would cost cuBLAS workspaces and slow scatter kernels
+        torch.use_deterministic_algorithms(False)
+    configure_matmul(device, cfg.precision)
+
+
+def build_trainer(cfgs: Sequence[RunConfig], device: torch.device) -> Trainer:
+    """The suites, the batched agent and the loop of seeds ``cfgs``, fresh (nothing restored)."""
+    cfg = cfgs[0]
+    suites = [make_suite(c.env, c.seed, c.suite) for c in cfgs]
+    probe = suites[0].make_env()
+    agent = get_method(cfg.method).build_seeds(cfg.algo, probe.obs_dim, probe.act_dim, [c.seed for c in cfgs], device)
+    probe.close()
+    return make_trainer(cfgs, suites, agent)
 
 
 def _check_batchable(cfgs: Sequence[RunConfig]) -> None:
@@ -224,11 +238,7 @@ def _train_batch(
         print(
             f"harness: building {cfg.env} ({label}) and the {cfg.method} agent, {seeds} …", file=sys.stderr, flush=True
         )
-    suites = [make_suite(c.env, c.seed, c.suite) for c in cfgs]
-    probe = suites[0].make_env()
-    agent = get_method(cfg.method).build_seeds(cfg.algo, probe.obs_dim, probe.act_dim, [c.seed for c in cfgs], device)
-    probe.close()
-    trainer = make_trainer(cfgs, suites, agent)
+    trainer = build_trainer(cfgs, device)
     started: list[Tracker] = []
     try:
         fresh = trainer.state_dicts()

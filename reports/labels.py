@@ -21,8 +21,14 @@ METHOD_LABELS: dict[str, str] = {
     "pearl": "PEARL",
     "sfc": "SFC",
     "metacard": "MetaCARD",
+    "sac": "SAC (memoryless)",
+    "oracle": "Oracle (task observed)",
 }
 """Display names; a method tag not listed here is shown as is."""
+
+REFERENCE_METHODS: tuple[str, ...] = ("sac", "oracle")
+"""Reference rows on the methods' SAC core (docs/methods/sac.md): ``sac`` infers nothing, ``oracle`` observes the
+true task. Listed after the meta-RL methods, never bolded, and their difference is the table's inference gap."""
 
 VARIANT_LABELS: dict[str, str] = {
     "no-lcard": "w/o L_CARD",
@@ -55,7 +61,25 @@ MUJOCO_ENVS: tuple[str, ...] = (
 )
 """The MuJoCo tasks in the paper's figure order (Figs. 3-5)."""
 
-PAPER_ENV_ORDER: tuple[str, ...] = ML1_ENVS + MUJOCO_ENVS
+ML1_CONTROL_ENVS: tuple[str, ...] = ("reach", "push")
+"""ML1 positive controls (a copy of `harness.suites.ML1_CONTROL_ENVS`): the goal is hidden from a memoryless
+policy, so only task inference solves them. Not part of the paper's Table 1: their own block of it."""
+
+GOAL_REVEALED_ENVS: frozenset[str] = frozenset(
+    {"door-unlock", "faucet-close", "door-close", "button-press", "door-lock", "handle-press"}
+)
+"""ML1 tasks whose goal is a fixed offset of an object the observation shows (``harness envs --inference``, a copy
+of `harness.inference`'s measured set): a memoryless policy can solve them, so their cells measure control."""
+REVEALED_MARK = "†"
+
+TABLE_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("Meta-World ML1", ML1_ENVS),
+    ("Meta-World ML1 controls", ML1_CONTROL_ENVS),
+    ("MuJoCo", MUJOCO_ENVS),
+)
+"""Table 1's blocks, in order; envs of none of them (the toys) form a last block, "Other tasks"."""
+
+PAPER_ENV_ORDER: tuple[str, ...] = ML1_ENVS + ML1_CONTROL_ENVS + MUJOCO_ENVS
 
 DEFAULT_VARIANT = "default"
 

@@ -15,18 +15,22 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from tempfile import TemporaryDirectory
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from reports.ablation import ablation_envs, build_ablation
-from reports.collect import download_artifact, filter_runs, load_curves, load_runs, resolve_duplicates
+from reports.collect import filter_runs, resolve_duplicates
 from reports.errors import ReportInputError
 from reports.labels import (
     DEFAULT_INTERVAL,
     DEFAULT_VARIANT,
+    PAPER_ENV_ORDER,
     PAPER_METHOD_ORDER,
+    REFERENCE_METHODS,
     SUITE_SHORT_NAMES,
+    TABLE_BLOCKS,
     Interval,
     env_label,
     method_label,
@@ -37,9 +41,10 @@ from reports.labels import (
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
 from reports.render import MISSING, to_html, to_latex, to_markdown
+from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
-from reports.tables import build_aggregate, build_table1
+from reports.tables import build_adaptation_gain, build_aggregate, build_table1
 from reports.tsne import Latents, TsnePanel, embed, plot_tsne, reference_table, separation_scores
 
 ABLATION = ("metacard", (DEFAULT_VARIANT, "no-lcard"))
@@ -68,9 +73,18 @@ def print_note(note: str) -> None:
     print(f"reports: note: {note}", file=sys.stderr)
 
 
+def as_source(
+    source: str | RunSource,
+    experiment_names: Sequence[str] | None = None,
+    include_unfinished: bool = False,
+    kinds: Sequence[str] | None = ("run",),
+) -> RunSource:
+    """A tracking URI is read as a `StoreSource` with these options; a source is used as it is."""
+    return StoreSource(source, experiment_names, include_unfinished, kinds) if isinstance(source, str) else source
+
+
 def _selected_runs(
-    tracking_uri: str,
-    experiment_names: Sequence[str] | None,
+    source: RunSource,
     include_unfinished: bool,
     budget: str | None,
     methods: Sequence[str] | None,
@@ -78,10 +92,9 @@ def _selected_runs(
     kinds: Sequence[str] | None = ("run",),
     notify: Notify | None = print_note,
 ) -> pd.DataFrame:
-    loaded = load_runs(tracking_uri, experiment_names, include_unfinished, kinds)
-    runs = filter_runs(loaded, budget, methods, envs)
+    runs = filter_runs(source.runs(), budget, methods, envs)
     if runs.empty:
-        where = f"experiments {list(experiment_names)}" if experiment_names else "the store"
+        where = source.describe()
         filters = ", ".join(
             f"{name} {value}" for name, value in (("budget", budget), ("methods", methods), ("envs", envs)) if value
         )
@@ -104,8 +117,42 @@ def _write(path: Path, text: str) -> Path:
     return path
 
 
+def table_blocks(runs: pd.DataFrame, envs: Sequence[str] | None) -> list[tuple[str, list[str]]]:
+    """Table 1's blocks (`labels.TABLE_BLOCKS`: ML1, the ML1 controls, MuJoCo, then "Other tasks") that have runs,
+    each with its envs in ``envs``' order (else the paper's)."""
+    present = [env for env in envs if env in set(runs["env"])] if envs else ordered(runs["env"], PAPER_ENV_ORDER)
+    blocks = [(title, [env for env in present if env in members]) for title, members in TABLE_BLOCKS]
+    known = {env for _, members in TABLE_BLOCKS for env in members}
+    blocks.append(("Other tasks", [env for env in present if env not in known]))
+    return [(title, block) for title, block in blocks if block]
+
+
+def _write_table1(
+    runs: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str]
+) -> dict[str, Path]:
+    """``table1.{md,tex,html}``, one table per block (a heading each in Markdown when there are several), and
+    ``adaptation.md``, every method's adaptation gain in the same blocks."""
+    blocks = table_blocks(runs, envs)
+    several = len(blocks) > 1
+    tables, gains = [], []
+    for n, (title, block) in enumerate(blocks):
+        label = "tab:table1" if n == 0 else f"tab:table1-{title.lower().replace(' ', '-')}"
+        tables.append((title, build_table1(runs, block, method_order, label=label)))
+        gains.append((title, build_adaptation_gain(runs, block, method_order)))
+
+    def markdown(parts: list[tuple[str, Any]]) -> str:
+        return "\n".join(f"## {title}\n\n{to_markdown(t)}" if several else to_markdown(t) for title, t in parts)
+
+    return {
+        "table1.md": _write(out_dir / "table1.md", markdown(tables)),
+        "table1.tex": _write(out_dir / "table1.tex", "\n".join(to_latex(t) for _, t in tables)),
+        "table1.html": _write(out_dir / "table1.html", "\n".join(to_html(t) for _, t in tables)),
+        "adaptation.md": _write(out_dir / "adaptation.md", markdown(gains)),
+    }
+
+
 def render_all(
-    tracking_uri: str,
+    source: str | RunSource,
     out_dir: Path,
     experiment_names: Sequence[str] | None = None,
     budget: str | None = None,
@@ -133,40 +180,67 @@ def render_all(
     resolved duplicate (None: silent). Returns file name -> path. Raises
     ``ReportInputError`` on bad input.
     """
-    runs = _selected_runs(tracking_uri, experiment_names, include_unfinished, budget, methods, envs, kinds, notify)
+    source = as_source(source, experiment_names, include_unfinished, kinds)
+    runs = _selected_runs(source, include_unfinished, budget, methods, envs, kinds, notify)
     require_unique_cells(runs)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = build_table1(runs, envs, method_order)
-    written = {
-        "table1.md": _write(out_dir / "table1.md", to_markdown(table)),
-        "table1.tex": _write(out_dir / "table1.tex", to_latex(table)),
-        "table1.html": _write(out_dir / "table1.html", to_html(table)),
-    }
-    suites = ordered(runs["suite"], tuple(SUITE_SHORT_NAMES))
+    written = _write_table1(runs, out_dir, envs, method_order)
+    for name, text in (
+        ("aggregate.md", aggregate_markdown(runs, envs, method_order, reps, seed)),
+        ("ablation.md", ablation_markdown(runs, envs, reps, seed, interval)),
+    ):
+        if text is not None:
+            written[name] = _write(out_dir / name, text)
+    curves = source.curves(runs)
+    written.update(
+        _write_figures(curves, out_dir, envs, method_order, ordered(runs["suite"], tuple(SUITE_SHORT_NAMES)))
+    )
+    return written
+
+
+def aggregate_markdown(
+    runs: pd.DataFrame, envs: Sequence[str] | None, method_order: Sequence[str], reps: int, seed: int
+) -> str | None:
+    """``aggregate.md``: one section per success-scored suite, one per env of a return-scored suite (returns of
+    different envs are not comparable); None without runs."""
     sections = []
-    for suite in suites:
+    for suite in ordered(runs["suite"], tuple(SUITE_SHORT_NAMES)):
         suite_runs = runs[runs["suite"] == suite]
         suite_envs = [env for env in envs if env in set(suite_runs["env"])] if envs else None
         if score_spec(suite).metric == "success_rate":
             groups = [(suite_label(suite), suite_envs)]
-        else:  # returns of different envs are not comparable: one aggregate per env
+        else:
             groups = [(env_label(env), [env]) for env in (suite_envs or ordered(suite_runs["env"], ()))]
         for title, group_envs in groups:
-            aggregate = build_aggregate(suite_runs, group_envs, method_order, reps=reps, seed=seed)
+            order = [*method_order, *(m for m in REFERENCE_METHODS if m not in method_order)]
+            aggregate = build_aggregate(suite_runs, group_envs, order, reps=reps, seed=seed)
             sections.append(f"## {title}\n\n{to_markdown(aggregate)}")
-    if sections:
-        written["aggregate.md"] = _write(out_dir / "aggregate.md", "\n".join(sections))
+    return "\n".join(sections) if sections else None
+
+
+def ablation_markdown(
+    runs: pd.DataFrame, envs: Sequence[str] | None, reps: int, seed: int, interval: Interval
+) -> str | None:
+    """``ablation.md``: each MetaCARD variant's final score and adaptation gain against the default, on the envs
+    where both ran; None where no env has two variants."""
     method, _ = ABLATION
     varied = ablation_envs(runs, method)
     order = [env for env in envs if env in varied] if envs else varied
-    if order:
-        parts = []
-        for title, score in (("Final score", "final"), ("Adaptation gain", "gain")):
-            table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score, interval=interval)
-            if any(cell.text != MISSING for row in table.rows for cell in row.cells):  # gain: needs return_episode_1
-                parts.append(f"## {title}\n\n{to_markdown(table)}")
-        written["ablation.md"] = _write(out_dir / "ablation.md", "\n".join(parts))
-    curves = load_curves(tracking_uri, runs=runs)
+    if not order:
+        return None
+    parts = []
+    for title, score in (("Final score", "final"), ("Adaptation gain", "gain")):
+        table = build_ablation(runs, method, order, reps=reps, seed=seed, score=score, interval=interval)
+        if any(cell.text != MISSING for row in table.rows for cell in row.cells):  # gain: needs return_episode_1
+            parts.append(f"## {title}\n\n{to_markdown(table)}")
+    return "\n".join(parts)
+
+
+def _write_figures(
+    curves: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str], suites: list[str]
+) -> dict[str, Path]:
+    """``curves_<suite>`` per suite, ``ablation`` where MetaCARD has variants, and their ``captions.md``."""
+    written: dict[str, Path] = {}
     captions = []
     for suite in ordered(curves["suite"], suites):
         stem = f"curves_{suite_short_name(suite)}"
@@ -193,7 +267,7 @@ def render_all(
 
 
 def render_tsne(
-    tracking_uri: str,
+    source: str | RunSource,
     out_dir: Path,
     env: str,
     experiment_names: Sequence[str] | None = None,
@@ -216,7 +290,8 @@ def render_tsne(
     run has no ``latents.npz`` are listed in the Markdown. ``random_state`` seeds t-SNE and
     the probe's folds.
     """
-    runs = _selected_runs(tracking_uri, experiment_names, include_unfinished, budget, methods, [env], kinds, notify)
+    source = as_source(source, experiment_names, include_unfinished, kinds)
+    runs = _selected_runs(source, include_unfinished, budget, methods, [env], kinds, notify)
     runs = runs[runs["variant"] == variant]
     require_unique_cells(runs)
     chosen_runs, skipped = [], []
@@ -228,12 +303,12 @@ def render_tsne(
             continue
         run = chosen.iloc[0]
         chosen_runs.append((f"{method_label(method, variant)} (seed {run['seed']})", run["run_id"]))
-    files, _ = render_tsne_runs(tracking_uri, out_dir, env, chosen_runs, "latents.npz", split, random_state, skipped)
+    files, _ = render_tsne_runs(source, out_dir, env, chosen_runs, "latents.npz", split, random_state, skipped)
     return files
 
 
 def render_tsne_runs(
-    tracking_uri: str,
+    source: str | RunSource,
     out_dir: Path,
     env: str,
     runs: Sequence[tuple[str, str]],
@@ -246,9 +321,10 @@ def render_tsne_runs(
     writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md`` and returns the files and the separation
     scores by title."""
     panels, lines, scores, skipped, with_refs = [], [], {}, list(skipped), []
+    source = as_source(source)
     with TemporaryDirectory() as tmp:
         for title, run_id in runs:
-            path = download_artifact(tracking_uri, run_id, artifact, Path(tmp) / run_id)
+            path = source.artifact(run_id, artifact, Path(tmp) / run_id.replace("/", "_").replace(":", "_"))
             if path is None:
                 label = title.rsplit(" (seed", 1)[0]
                 skipped.append(f"{label}: run {run_id} has no {artifact}")

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 MISSING = "—"
 """Text of a cell without data; never 0."""
+GROUP_MARKS = "†‡"
+"""Footnote marks a column group's label may end with (``labels.REVEALED_MARK``)."""
 
 
 @dataclass(frozen=True)
@@ -58,8 +60,10 @@ class Table:
                 raise ValueError(f"row {row.label!r} has {len(row.cells)} cells, expected {width}")
 
     def column(self, group: str, subcolumn: str) -> tuple[Cell, ...]:
-        """The cells of one column, top to bottom."""
-        index = self.groups.index(group) * len(self.subcolumns) + self.subcolumns.index(subcolumn)
+        """The cells of one column, top to bottom; ``group`` with or without its footnote mark (`GROUP_MARKS`)."""
+        bare = [g.rstrip(GROUP_MARKS) for g in self.groups]
+        position = self.groups.index(group) if group in self.groups else bare.index(group)
+        index = position * len(self.subcolumns) + self.subcolumns.index(subcolumn)
         return tuple(row.cells[index] for row in self.rows)
 
 
@@ -92,6 +96,8 @@ _LATEX_SPECIAL = {
     "±": r"$\pm$",
     "²": r"$^2$",
     "—": "---",
+    "†": r"\textsuperscript{\dag}",
+    "−": r"$-$",
 }
 
 

@@ -20,8 +20,11 @@ from reports.errors import ReportInputError
 from reports.labels import (
     AVERAGE_RETURN,
     DEFAULT_VARIANT,
+    GOAL_REVEALED_ENVS,
     PAPER_ENV_ORDER,
     PAPER_METHOD_ORDER,
+    REFERENCE_METHODS,
+    REVEALED_MARK,
     SPLITS,
     SUCCESS_PERCENT,
     ScoreSpec,
@@ -40,9 +43,11 @@ from reports.stats import (
     require_unique_cells,
     score_matrix,
     stratified_bootstrap_ci,
+    welch_interval,
 )
 
 __all__ = [
+    "build_adaptation_gain",
     "build_aggregate",
     "build_table1",
     "env_scores",
@@ -158,20 +163,71 @@ def _table1_caption(specs: dict[str, ScoreSpec], summary: pd.DataFrame, decimals
     return caption, (f"Seeds per cell: {typical}" + (f", except {'; '.join(odd)}" if odd else "") + ".",)
 
 
+def _row_order(frame: pd.DataFrame, method_order: Sequence[str]) -> list[tuple[str, str]]:
+    """Rows: the meta-RL methods in ``method_order`` (unknown ones appended), then the reference rows."""
+    order = [*[m for m in method_order if m not in REFERENCE_METHODS], *REFERENCE_METHODS]
+    keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), order)
+    return [k for k in keys if k[0] not in REFERENCE_METHODS] + [k for k in keys if k[0] in REFERENCE_METHODS]
+
+
+def _group_label(env: str) -> str:
+    return env_label(env) + (REVEALED_MARK if env in GOAL_REVEALED_ENVS else "")
+
+
+REVEALED_NOTE = (
+    f"{REVEALED_MARK} The goal is a fixed offset of an object the observation shows (harness envs --inference):"
+    " a memoryless policy can solve the task, so these columns measure control, not task inference."
+)
+
+
+def _difference_cell(x: np.ndarray, y: np.ndarray, decimals: int) -> Cell:
+    """``mean(y) − mean(x)`` with Welch's 95 % t interval (docs/reports.md); one seed in an arm: ``(n=1)``."""
+    if x.size == 0 or y.size == 0:
+        return Cell(MISSING)
+    delta = float(y.mean() - x.mean())
+    if x.size < 2 or y.size < 2:
+        return Cell(f"{delta:.{decimals}f} (n={min(x.size, y.size)})")
+    low, high = welch_interval(x, y)
+    return Cell(_interval_text(delta, low, high, decimals))
+
+
+def _gap_row(frame: pd.DataFrame, envs: Sequence[str], specs: dict[str, ScoreSpec], decimals: int) -> Row | None:
+    """Inference gap per column: oracle − sac, over their seeds; None without both reference methods."""
+    sac, oracle = REFERENCE_METHODS
+    default = frame[frame["variant"] == DEFAULT_VARIANT]
+    if not {sac, oracle} <= set(default["method"]):
+        return None
+    cells = []
+    for env in envs:
+        spec = specs[env]
+        for split in SPLITS:
+            key = metric_key(split, spec.metric)
+            arm = {
+                m: default.loc[(default["method"] == m) & (default["env"] == env), key].dropna().to_numpy(float)
+                * spec.scale
+                for m in (sac, oracle)
+            }
+            cells.append(_difference_cell(arm[sac], arm[oracle], decimals))
+    return Row(f"Inference gap ({oracle} − {sac})", tuple(cells))
+
+
 def build_table1(
     frame: pd.DataFrame,
     envs: Sequence[str] | None = None,
     method_order: Sequence[str] = PAPER_METHOD_ORDER,
     decimals: int = 2,
+    label: str = "tab:table1",
 ) -> Table:
     """Table 1: rows = (method, variant) in ``method_order`` (unknown methods appended,
-    variants after their method's default), a Train and a Test column per env (paper order
-    unless ``envs`` is given), cells ``"mean ± SE"`` with ``decimals`` decimals."""
+    variants after their method's default), then the reference rows ``sac`` and ``oracle`` and, where both
+    ran, their difference (the inference gap, Welch 95 % interval); a Train and a Test column per env
+    (paper order unless ``envs`` is given), cells ``"mean ± SE"`` with ``decimals`` decimals. Bold marks the
+    best meta-RL method; a column of a task whose goal the observation reveals carries `REVEALED_MARK`."""
     envs = _select_envs(frame, envs)
     frame = frame[frame["env"].isin(envs)]
     specs = env_scores(frame, envs)
     summary = summarise_final(frame, envs).set_index(["method", "variant", "env", "split"])
-    row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
+    row_keys = _row_order(frame, method_order)
     columns = [[] for _ in range(len(envs) * len(SPLITS))]  # one list of cells per column
     for method, variant in row_keys:
         for i, (env, split) in enumerate((env, split) for env in envs for split in SPLITS):
@@ -181,20 +237,73 @@ def build_table1(
                 columns[i].append(Cell(cell_text(mean, se, n, decimals), float(mean)))
             else:
                 columns[i].append(Cell(MISSING))
-    columns = [_mark_best(column, decimals) for column in columns]
-    rows = tuple(
+    ranked = sum(method not in REFERENCE_METHODS for method, _ in row_keys)
+    columns = [_mark_best(column[:ranked], decimals) + column[ranked:] for column in columns]
+    rows = [
         Row(method_label(method, variant), tuple(column[r] for column in columns))
         for r, (method, variant) in enumerate(row_keys)
-    )
+    ]
+    gap = _gap_row(frame, envs, specs, decimals)
+    rows += [gap] if gap is not None else []
     caption, notes = _table1_caption(specs, summary.reset_index(), decimals)
+    if gap is not None:
+        notes += (
+            "Inference gap: the oracle's mean minus the memoryless SAC's, with Welch's 95 % t interval where both"
+            " have two or more seeds; it is what task inference can add on this task at this budget.",
+        )
+    if set(envs) & GOAL_REVEALED_ENVS:
+        notes += (REVEALED_NOTE,)
     return Table(
         caption=caption,
-        label="tab:table1",
+        label=label,
         row_header="Method",
-        groups=tuple(env_label(env) for env in envs),
+        groups=tuple(_group_label(env) for env in envs),
         subcolumns=SUBCOLUMNS,
-        rows=rows,
+        rows=tuple(rows),
         notes=notes,
+    )
+
+
+GAIN_KEYS = ("return", "return_episode_1")
+"""The adaptation gain reads the scored episode's return and the first (prior-belief) episode's."""
+
+
+def build_adaptation_gain(
+    frame: pd.DataFrame,
+    envs: Sequence[str] | None = None,
+    method_order: Sequence[str] = PAPER_METHOD_ORDER,
+    decimals: int = 2,
+) -> Table:
+    """Every method's adaptation gain per env and split: the scored episode's return minus the first
+    episode's (acting on the prior belief, before any context), mean ± SE over seeds. Positive: the
+    method used what it collected. A memoryless method's gain is the episodes' noise."""
+    envs = _select_envs(frame, envs)
+    frame = frame[frame["env"].isin(envs)]
+    row_keys = _row_order(frame, method_order)
+    rows = []
+    for method, variant in row_keys:
+        cells = []
+        for env in envs:
+            runs = frame[(frame["method"] == method) & (frame["variant"] == variant) & (frame["env"] == env)]
+            for split in SPLITS:
+                scored, first = (runs[metric_key(split, key)] for key in GAIN_KEYS)
+                gain = (scored - first).dropna().to_numpy(dtype=float)  # [S]
+                if gain.size == 0:
+                    cells.append(Cell(MISSING))
+                    continue
+                mean, se = mean_and_se(gain)
+                cells.append(Cell(cell_text(mean, se, gain.size, decimals), float(mean)))
+        rows.append(Row(method_label(method, variant), tuple(cells)))
+    return Table(
+        caption="Adaptation gain: return of the scored meta-test episode minus the return of the first episode"
+        f" (prior belief, no context yet), mean ± standard error over seeds (n=1: one seed); {MISSING}: no run"
+        " or no first-episode return.",
+        label="tab:adaptation",
+        row_header="Method",
+        groups=tuple(_group_label(env) for env in envs),
+        subcolumns=SUBCOLUMNS,
+        rows=tuple(rows),
+        notes=(REVEALED_NOTE,) if set(envs) & GOAL_REVEALED_ENVS else (),
     )
 
 

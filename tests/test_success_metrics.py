@@ -99,8 +99,10 @@ def test_a_mujoco_run_logs_no_success_rate_and_table1_reports_its_return(mlflow_
     assert SUCCESS_KEYS <= logged["point-robot"]
 
     files = render_all(mlflow_uri, tmp_path / "out", reps=20, notify=None)
-    header, _, row = files["table1.md"].read_text(encoding="utf-8").splitlines()[:3]
-    columns = dict(zip(header.split(" | ")[1:], row.split(" | ")[1:], strict=True))
+    lines = files["table1.md"].read_text(encoding="utf-8").splitlines()
+    start = lines.index("## MuJoCo") + 2  # Table 1's MuJoCo block: its header, the rule, the first row
+    header, _, row = lines[start : start + 3]
+    columns = dict(zip(header.strip("| ").split(" | ")[1:], row.strip("| ").split(" | ")[1:], strict=True))
     cheetah_return = runs["half-cheetah-dir"].data.metrics["eval/test/return"]
     assert columns["Half-Cheetah-Dir Test"].startswith(f"{cheetah_return:.2f}")  # the return, not a 0 % success
     assert {"curves_mujoco.png", "curves_toy.png"} <= set(files)

@@ -1,0 +1,155 @@
+"""``docs/results.md`` from the results dataset alone: ``python -m reports page`` (``nox -s results_page``).
+
+Per budget: Table 1 in its blocks, the adaptation gain, the aggregates, the L_CARD ablation where it ran, one
+learning-curve table per task (mean test score over seeds at each evaluation) and the list of runs with their
+config hashes, commits, CPU model and times. Deterministic (bootstraps seeded), so the committed page can be
+checked against what the committed data renders (``tests/test_results_page.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from reports.collect import metric_key
+from reports.labels import (
+    DEFAULT_INTERVAL,
+    PAPER_ENV_ORDER,
+    PAPER_METHOD_ORDER,
+    REFERENCE_METHODS,
+    env_label,
+    method_label,
+    ordered,
+    ordered_rows,
+    score_spec,
+)
+from reports.pipeline import ablation_markdown, aggregate_markdown, table_blocks
+from reports.render import MISSING, to_markdown
+from reports.sources import RESULTS_RUN_PREFIX, ResultsSource
+from reports.stats import require_unique_cells
+from reports.tables import build_adaptation_gain, build_table1
+
+BUDGET_ORDER = ("paper", "small", "smoke")
+PAGE_REPS = 2000
+PAGE_SEED = 0
+
+
+def _demote(markdown: str, levels: int) -> str:
+    """Headings one or more levels down, so a report's ``## `` sections nest under the page's."""
+    return "\n".join("#" * levels + line if line.startswith("#") else line for line in markdown.splitlines())
+
+
+def _blocks(runs: pd.DataFrame, build) -> str:  # noqa: ANN001 - a table builder of reports.tables
+    parts = []
+    for title, envs in table_blocks(runs, None):
+        parts.append(f"#### {title}\n\n{to_markdown(build(runs, envs))}")
+    return "\n".join(parts)
+
+
+def curve_table(records: dict[str, dict], runs: pd.DataFrame, env: str) -> str:
+    """Mean test score over seeds at each evaluation step of ``env``, one column per (method, variant)."""
+    spec = score_spec(runs.loc[runs["env"] == env, "suite"].iloc[0])
+    env_runs = runs[runs["env"] == env]
+    keys = ordered_rows(zip(env_runs["method"], env_runs["variant"], strict=True), PAPER_METHOD_ORDER)
+    keys = [k for k in keys if k[0] not in REFERENCE_METHODS] + [k for k in keys if k[0] in REFERENCE_METHODS]
+    columns: dict[tuple[str, str], dict[int, list[float]]] = {}
+    for key in keys:
+        chosen = env_runs[(env_runs["method"] == key[0]) & (env_runs["variant"] == key[1])]
+        points: dict[int, list[float]] = {}
+        for run_id in chosen["run_id"]:
+            evaluations = records[run_id]["evaluations"]
+            values = evaluations["metrics"].get(metric_key("test", spec.metric), [])
+            for step, value in zip(evaluations["env_steps"], values, strict=False):
+                if value is not None:
+                    points.setdefault(int(step), []).append(value * spec.scale)
+        columns[key] = points
+    steps = sorted({step for points in columns.values() for step in points})
+    header = "| env steps | " + " | ".join(method_label(*key) for key in keys) + " |"
+    lines = [header, "|---:|" + "---:|" * len(keys)]
+    for step in steps:
+        cells = []
+        for key in keys:
+            values = columns[key].get(step)
+            cells.append(MISSING if not values else f"{sum(values) / len(values):.2f}")
+        lines.append(f"| {step:,} | " + " | ".join(cells) + " |")
+    counts = env_runs.groupby(["method", "variant"])["seed"].nunique()
+    seeds = ", ".join(f"{method_label(*key)} {counts[key]}" for key in keys)
+    return "\n".join(lines) + f"\n\nMeta-test {spec.unit} on test tasks, mean over seeds (seeds: {seeds}).\n"
+
+
+def _minutes(seconds: float | None) -> str:
+    return MISSING if seconds is None else f"{seconds / 60:.1f}"
+
+
+def run_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
+    lines = [
+        "| task | method | seed | config hash | commit | CPU | wall min | CPU min | final test | file |",
+        "|---|---|---:|---|---|---|---:|---:|---:|---|",
+    ]
+    order = {env: i for i, env in enumerate(ordered(runs["env"], PAPER_ENV_ORDER))}
+    for run in sorted(runs.to_dict("records"), key=lambda r: (order[r["env"]], r["method"], r["variant"], r["seed"])):
+        record = records[run["run_id"]]
+        spec = score_spec(run["suite"])
+        final = run[metric_key("test", spec.metric)] * spec.scale
+        shown = run["run_id"].removeprefix(RESULTS_RUN_PREFIX)
+        lines.append(
+            f"| {env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']} |"
+            f" `{record['config_hash']}` | `{(record.get('git_sha') or 'unknown')[:10]}` |"
+            f" {(record.get('host') or {}).get('cpu_model') or MISSING} | {_minutes(record.get('wall_s'))} |"
+            f" {_minutes(record.get('cpu_s'))} | {final:.2f} | `{shown}` |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -> str:
+    require_unique_cells(runs)
+    n_runs, n_cells = len(runs), runs.groupby(["method", "variant", "env"]).ngroups
+    hours = sum((records[r].get("cpu_s") or records[r].get("wall_s") or 0.0) for r in runs["run_id"]) / 3600
+    parts = [
+        f"## Budget `{budget}`",
+        f"{n_runs} runs in {n_cells} cells (method × task), {hours:.1f} CPU hours"
+        " (process CPU time where recorded, else wall time).",
+        "### Table 1",
+        _blocks(runs, lambda frame, envs: build_table1(frame, envs, label="tab:table1")),
+        "### Adaptation gain",
+        _blocks(runs, build_adaptation_gain),
+    ]
+    aggregate = aggregate_markdown(runs, None, PAPER_METHOD_ORDER, PAGE_REPS, PAGE_SEED)
+    if aggregate is not None:
+        parts += ["### Aggregates", _demote(aggregate, 2)]
+    ablation = ablation_markdown(runs, None, PAGE_REPS, PAGE_SEED, DEFAULT_INTERVAL)
+    if ablation is not None:
+        parts += ["### L_CARD ablation (Fig. 7)", _demote(ablation, 2)]
+    parts.append("### Learning curves")
+    for env in ordered(runs["env"], PAPER_ENV_ORDER):
+        parts += [f"#### {env_label(env)}", curve_table(records, runs, env)]
+    parts += ["### Runs", run_table(records, runs)]
+    return "\n\n".join(part.strip("\n") for part in parts) + "\n"
+
+
+HEADER = """<!-- Generated by `nox -s results_page` from {root}/: edit the data, not this page. -->
+
+# Results
+
+Every number below is rendered from the committed results dataset, `{root}/` (one JSON file per finished
+run: docs/results-data.md), by `nox -s results_page`; a test fails when this page and the data disagree.
+Each run lists the config hash and commit it ran; `harness reproduce {root}/<budget>/<env>/<method>/seed<k>.json`
+reruns one and compares it with the file, evaluation by evaluation. Figures: `python -m reports table --results
+{root}/<budget>` writes Table 1 in LaTeX and HTML and the learning-curve, ablation and t-SNE figures.
+"""
+
+
+def render_page(root: Path, roots: Sequence[Path] | None = None) -> str:
+    """The whole page for the dataset at ``root`` (``roots``: the folders to read, default ``[root]``)."""
+    text = HEADER.format(root=root.as_posix())
+    files = list(root.rglob("*.json")) if root.is_dir() else []
+    if not files:
+        return text + "\nNo runs in the dataset yet.\n"
+    source = ResultsSource(tuple(roots or [root]))
+    records = source.records()
+    runs = source.runs()
+    for budget in ordered(runs["budget"], BUDGET_ORDER):
+        text += "\n" + _budget_section(records, runs[runs["budget"] == budget], budget)
+    return text

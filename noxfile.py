@@ -44,8 +44,18 @@ def smoke(session: nox.Session) -> None:
 
 @nox.session
 def paper_table(session: nox.Session) -> None:
-    """Table 1 and Figs. 2-5: every method x ML1 tasks x seeds 0 1 2 (reused when finished); docs/studies.md."""
-    session.run(PY, "-m", "harness.cli", "study", "paper_table", *session.posargs)
+    """Table 1 and Figs. 2-5: every method x ML1 tasks x seeds 0 1 2 (reused when finished); docs/studies.md.
+    With ``-- --results results/small`` it trains nothing: Table 1, the adaptation gain, the curves and Fig. 7
+    from the committed dataset (plus ``--tracking-uri`` to add a store), and Fig. 6 on faucet-close where its
+    latents are in the dataset."""
+    if "--results" not in session.posargs:
+        session.run(PY, "-m", "harness.cli", "study", "paper_table", *session.posargs)
+        return
+    session.run(PY, "-m", "reports", "table", *session.posargs)
+    tsne = [a for a in session.posargs if a not in ("--envs",)]
+    results = tsne[tsne.index("--results") : tsne.index("--results") + 2]
+    out = tsne[tsne.index("--out") : tsne.index("--out") + 2] if "--out" in tsne else []
+    session.run(PY, "-m", "reports", "tsne", *results, *out, "--env", "faucet-close", success_codes=[0, 2])
 
 
 @nox.session

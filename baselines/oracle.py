@@ -1,4 +1,6 @@
-"""``oracle``: memoryless SAC that observes the true task, the ceiling of task inference.
+"""``oracle``: memoryless SAC that observes the true task: an upper reference for task inference only where the
+observation hides the task (``harness envs --inference``); on ML1 tasks whose goal the observation reveals, it
+sees nothing `sac` cannot read.
 
 The `sac` row's agent on observations that carry the task (``suite.observe_task``): on ML1
 Meta-World's own goal slice ``obs[-3:]`` is filled in (fully observable mode), elsewhere the

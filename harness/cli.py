@@ -37,7 +37,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Every help text ends with its default (issue #15); the examples epilog keeps its lines.
+    """Every help text ends with its default; the examples epilog keeps its lines.
 
     argparse's own defaults formatter also prints "(default: None)" and "(default: False)", which say
     nothing, and "[0]" for lists; those defaults are spelled out in the help text instead.
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from harness.tracking import SOURCE_ENV
 
-    # MLflow's Source of every run this command creates, in this process and its workers (issue #15)
+    # MLflow's Source of every run this command creates, in this process and its workers
     before = os.environ.get(SOURCE_ENV)
     os.environ[SOURCE_ENV] = " ".join(["harness", args.command] + ([args.study] if args.command == "study" else []))
     try:
@@ -396,7 +396,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     from harness.tracking import check_uri, default_tracking_uri
 
-    # a malformed store URI is one line before anything is resolved, built or opened (issue #15)
+    # a malformed store URI is one line before anything is resolved, built or opened
     uri = args.tracking_uri or default_tracking_uri()
     check_uri(uri)
     if args.command == "tune":

@@ -4,7 +4,7 @@ The same command resumes a killed run: its checkpoint (under ``checkpoint_dir``,
 experiment and config hash) names the MLflow run to continue, and metric steps already
 logged are not logged again. A run already FINISHED with the same config hash is reused.
 
-Safety (issue #16): a lock per run folder admits one writer; the first checkpoint is written at
+Safety: a lock per run folder admits one writer; the first checkpoint is written at
 iteration 0, before any training; a checkpoint is resumed only if its config hash, format and
 experiment match, and a RUNNING run whose lock is free (its process died) is marked KILLED,
 then resumed. Runs the harness ends early carry the reason in tag ``harness.end_reason``.
@@ -80,7 +80,7 @@ def _tags(cfg: RunConfig) -> dict[str, str]:
     # kind: what the run is for, so reports pick benchmark runs only (docs/reports.md);
     # tuning passes kind=trial through RunOptions.tags, which override these
     return {
-        # the run's Description in MLflow's UI: its charts' x-axis reads "Step" (issue #15)
+        # the run's Description in MLflow's UI: its charts' x-axis reads "Step"
         "mlflow.note.content": f"{cfg.method} ({cfg.variant}) on {cfg.env}, seed {cfg.seed}, budget {cfg.budget}."
         " Metric steps (the charts' Step axis) are training environment steps summed over tasks; docs/metrics.md.",
         "kind": "run",
@@ -114,7 +114,7 @@ def run_folder(cfg: RunConfig, opts: RunOptions) -> Path:
 def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     """Train ``cfg`` to the end, resuming its checkpoint if there is one; reuse an identical FINISHED run.
 
-    One writer per run (issue #16): the run's lock (`harness.locks.FileLock` beside the checkpoint)
+    One writer per run: the run's lock (`harness.locks.FileLock` beside the checkpoint)
     is held for the whole run; a second identical command raises `RunBusyError` without touching
     anything, unless ``opts.wait_for_lock``.
     """
@@ -122,7 +122,7 @@ def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
 
 
 def run_seeds(cfgs: Sequence[RunConfig], opts: RunOptions) -> list[RunOutcome]:
-    """`run` for configs that differ only in their seed, trained together in one process (issue #11).
+    """`run` for configs that differ only in their seed, trained together in one process.
 
     Every seed is its own MLflow run, config hash, checkpoint and lock, exactly as if run alone; seeds
     with a FINISHED run are reused and not trained; the others train as one batched agent (K seeds),

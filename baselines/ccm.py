@@ -278,7 +278,7 @@ class CCMAgent(PEARLAgent):
         """
         (t, n), b = batch.context.obs.shape[-3:-1], batch.rl.obs.shape[-2]
         k = randint(n, (t, b), self.generators, self.device)  # [K, T, B]
-        # fp32 even under bf16 autocast (#10): r_int is a difference of two nearly equal cross-entropies
+        # fp32 even under bf16 autocast: r_int is a difference of two nearly equal cross-entropies
         # that bf16's 8-bit mantissa rounds to 0, and z_prev must match the fp32 one acting computes
         with torch.autocast(self.device.type, enabled=False):
             z_prev, z_new = self.prefix_latents(

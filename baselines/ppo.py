@@ -300,7 +300,7 @@ def ppo_update(
     (the sum over seeds is what is differentiated, so each gets its own gradient) and its gradients
     are clipped on their own norm (`clip_grad_norms`). ``params`` are [K, ...] (`baselines.recurrent`).
 
-    Returns the means over the minibatch steps as [K] tensors, with no host sync (issue #10); they
+    Returns the means over the minibatch steps as [K] tensors, with no host sync (docs/device.md); they
     are summed in float64, which is exactly what summing Python floats did before."""
     num_trials = data.mask.shape[1]
     check(1 <= num_minibatches <= num_trials, f"{num_minibatches} minibatches for {num_trials} trials")

@@ -1,11 +1,11 @@
 """Gradient steps per second of the SAC-family methods against a plain-torch SAC of the same sizes,
-and the time of one PPO ``learn`` of the on-policy methods (issue #10).
+and the time of one PPO ``learn`` of the on-policy methods (docs/device.md).
 
     python bench/grad_steps.py                                   # every method, smoke small paper, door-close, CPU
     python bench/grad_steps.py --device cuda --precision bf16 --budgets paper
     python bench/grad_steps.py --methods pearl metacard --budgets small --steps 50 --threads 2
     python bench/grad_steps.py --quick                           # a few steps each: a check, not a figure
-    python bench/grad_steps.py --methods pearl metacard --seeds 3  # 3 seeds in one batched agent (issue #11)
+    python bench/grad_steps.py --methods pearl metacard --seeds 3  # 3 seeds in one batched agent (docs/seeds.md)
 
 SAC family (pearl, metacard, sfc, ccm; also sac and oracle when named): each method is built as a run
 builds it (``resolve(method, env, budget=...)``, then ``METHOD.build`` with the training generator on

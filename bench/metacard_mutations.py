@@ -1,4 +1,4 @@
-"""Mutation check of MetaCARD's loss inputs (issue #13): each mutation is a wrong input to a loss that
+"""Mutation check of MetaCARD's loss inputs: each mutation is a wrong input to a loss that
 once passed every MetaCARD test; the script applies it to a scratch copy of the repository, runs the
 MetaCARD test files there, and reports which tests fail. Every mutant must be killed.
 

@@ -1,4 +1,4 @@
-"""What training K seeds in one batched agent costs against one seed (issue #11).
+"""What training K seeds in one batched agent costs against one seed (docs/seeds.md).
 
     python bench/seed_batch.py                                    # pearl, metacard; K = 1 3 10; smoke small paper
     python bench/seed_batch.py --budgets smoke --seeds 1 2 3 --steps 200
@@ -14,7 +14,7 @@ epochs and VAE steps of an iteration) on random trials of the schedule's shapes 
 ``episodes_per_trial`` episodes). The K values of one (method, budget) are timed in
 interleaved rounds, so a load change on a shared machine hits all alike. Columns: ``calls/s``
 (batched updates per second), ``seed-steps/s`` (K × calls/s: one seed's gradient steps per second),
-``cost vs K=1`` (time per call over the one-seed agent's; ≤ 2 for K = 3 is the issue's CPU target at
+``cost vs K=1`` (time per call over the one-seed agent's; ≤ 2 for K = 3 is the CPU target at
 smoke sizes) and ``seeds/s gain`` (K / cost). Rates are process-CPU time on the CPU, wall time on CUDA.
 
 Whole runs (``--whole-run-iterations``, at the smoke budget): the K-seed trainer of `harness.run`

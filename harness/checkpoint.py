@@ -11,7 +11,7 @@ Numpy arrays and scalars in a state dict (replay buffers) are stored as tensors 
 Tensors are mapped to ``map_location`` on load (CPU unless told otherwise).
 
 Writes go to a uniquely named temporary file in the same folder, fsync, then rename: a kill leaves
-the old or the new file, and two writers never share a temporary file (issue #16).
+the old or the new file, and two writers never share a temporary file.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ import numpy as np
 import torch
 
 FORMAT = 4
-"""1: pickled numpy arrays, no config hash (before #16); 2: weights-only, meta with config hash; 3: the agent's
-networks, optimiser moments and training generators carry the seed axis (issue #11), one seed per file."""
+"""1: pickled numpy arrays, no config hash (before 88d0338); 2: weights-only, meta with config hash; 3: the agent's
+networks, optimiser moments and training generators carry the seed axis (2b1a855), one seed per file."""
 FILE_NAME = "checkpoint.pt"
 _ARRAY, _SCALAR = "__ndarray__", "__npscalar__"
 _FIX = "delete it or rerun with --fresh"

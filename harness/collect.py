@@ -4,7 +4,7 @@ This is the only code that steps environments for training or evaluation. The ca
 decides how z changes between episodes (``between_episodes``): PEARL's training schedule
 conditions on the encoder buffer, the meta-test protocol on the online context.
 
-With K seeds in one agent (issue #11) the slots are seed-major (K groups of E) and each group
+With K seeds in one agent (docs/seeds.md) the slots are seed-major (K groups of E) and each group
 resets its environments from its own seed's generator, so every slot runs as in a lone run.
 """
 

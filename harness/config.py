@@ -63,7 +63,7 @@ class RunConfig:
     @property
     def cell_key(self) -> str:
         """The canonical JSON of the config with its seed set to 0: equal exactly for the seeds of one cell,
-        the configs that can train together as one batched agent (issue #11)."""
+        the configs that can train together as one batched agent (docs/seeds.md)."""
         return to_json(dataclasses.replace(self, seed=0))
 
     def params(self) -> dict[str, Any]:

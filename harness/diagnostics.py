@@ -109,9 +109,9 @@ def collapse_hint(history: Sequence[tuple[int, float]]) -> str | None:
 
     ``history`` is the run's (env step, success rate) evaluations in order. Flagged when the best
     evaluation reached at least 0.5, came before the last two, and the mean of the last two (the
-    figure #12's targets read) is at most half of it: the run learned the task and lost it, which the
+    figure a Table 1 cell reads) is at most half of it: the run learned the task and lost it, which the
     last iteration's diagnostics alone (`verdict`) cannot show. Measured on PEARL faucet-close at
-    small (docs/budgets.md): 1.0 at 45k env steps, 0.05 over the last two evaluations.
+    small (3fa78f5d59acd879, docs/budgets.md): 1.0 at 45k env steps, 0.05 over the last two evaluations.
     """
     if len(history) < 3:
         return None

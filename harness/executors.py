@@ -362,7 +362,7 @@ def _run_cells(job: tuple[list[Any], RunOptions]) -> list[RunOutcome] | str:
 
 def seed_groups(cells: Sequence[Cell], indices: Sequence[int], batch_seeds: bool) -> list[list[int]]:
     """``indices`` as the jobs that run them: with ``batch_seeds``, the cells whose configs differ only in
-    the seed form one group (issue #11); without, every cell is a group of its own. Groups in the order of
+    the seed form one group (docs/seeds.md); without, every cell is a group of its own. Groups in the order of
     their first cell, each in seed order: `harness.run.run_seeds` takes the locks in that order, so two
     grids waiting for each other's seeds (``wait_for_lock``) never hold one lock each."""
     groups: dict[Any, list[int]] = {}

@@ -1,4 +1,4 @@
-"""What every training loop of K seeds in lockstep shares (issue #11): one agent for all seeds, one
+"""What every training loop of K seeds in lockstep shares (docs/seeds.md): one agent for all seeds, one
 iteration count, and per-seed state (`harness.offpolicy.SeedRun`, `harness.onpolicy.OnPolicySeed`) that
 checkpoints as K separate states, each exactly what that seed run alone would save."""
 

@@ -31,7 +31,7 @@ from metacard.core.types import TrainBatch, TransitionBatch
 
 NUMPY_STREAMS = ("collect", "tasks", "eval")
 TORCH_STREAMS = ("collect_act", "collect_context", "eval_act", "replay")
-"""On the agent's device: replay and context draws never leave it (issue #10)."""
+"""On the agent's device: replay and context draws never leave it (docs/device.md)."""
 
 
 @dataclass
@@ -83,7 +83,7 @@ class SeedRun:
 
 class OffPolicyTrainer(Lockstep):
     """Owns the environments, the iteration count and, per seed (`SeedRun`), the buffers, random streams
-    and counters of K seeds trained together by one agent (issue #11; K = 1 is an ordinary run).
+    and counters of K seeds trained together by one agent (K = 1 is an ordinary run).
 
     Seeds run in lockstep: every phase collects all seeds' slots in one rollout (seed-major slots, one
     batched policy call per step), every gradient step updates all seeds in one batched call, and each

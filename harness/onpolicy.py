@@ -117,7 +117,7 @@ class OnPolicySeed:
 
 class OnPolicyTrainer(Lockstep):
     """Owns the env slots, the iteration count and, per seed (`OnPolicySeed`), the streams and counters of
-    K seeds trained together by one recurrent agent (issue #11; K = 1 is an ordinary run).
+    K seeds trained together by one recurrent agent (K = 1 is an ordinary run).
 
     Seeds run in lockstep: each iteration collects every seed's trials in one rollout (seed-major slots,
     one batched recurrent step per env step) and learns from them in one batched ``learn``; seed k's

@@ -67,7 +67,7 @@ class EvalResult:
     """Mean over the scored episodes of each per-episode diagnostic (e.g. ``min_obj_to_target``)."""
     context_features: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     """[tasks * trials, 2·O + A + 1] `context_features` of the context each latent row was inferred from:
-    the raw-feature reference of the t-SNE separation score (issue #15)."""
+    the raw-feature reference of the t-SNE separation score."""
 
 
 CONTEXT_FIELDS = ("obs", "act", "rew", "next_obs")

@@ -92,8 +92,8 @@ class StudyOptions:
     progress: bool = True
     """One line per finished cell on stderr."""
     batch_seeds: bool | None = None
-    """Train the seeds of each cell together in one job, as one batched agent (issue #11;
-    `harness.executors.run_grid`); None: on when the study's device is a CUDA device."""
+    """Train the seeds of each cell together in one job, as one batched agent
+    (`harness.executors.run_grid`); None: on when the study's device is a CUDA device."""
 
     def seeds_batched(self) -> bool:
         """``batch_seeds`` with its default resolved (``device="auto"`` by `resolve_device`)."""
@@ -228,7 +228,7 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
 
 def _expand(plan: Plan, opts: StudyOptions) -> list[Cell]:
     """The grid's cells; when a study of several methods is refused, the error names the method that
-    refused it (a ``--set`` key only some methods have said nothing about which one; issue #15)."""
+    refused it (a ``--set`` key only some methods have said nothing about which one)."""
     rest = (plan.envs, plan.seeds, opts.budget, plan.variants, opts.overrides, 1, opts.precision)
     try:
         return expand(plan.methods, *rest)
@@ -365,7 +365,7 @@ def embed_latents(job: EmbedJob) -> str:
     on its first ``num_tasks`` test tasks and log the posterior means as ``latents_tsne.npz``
     (keys as ``latents.npz``: z [K, Z], task_index [K], split [K]; K = tasks × trials).
 
-    Two references for the separation score (issue #15: on ML1 the context's observations carry the
+    Two references for the separation score (on ML1 the context's observations carry the
     task's object positions, so separation alone shows little): ``context_features`` [K, 2·O + A + 1],
     the mean transition of the context each z was inferred from (`harness.protocol.context_features`),
     and ``z_untrained`` [K, Z], the same protocol and streams run by the run's iteration-0 agent
@@ -456,7 +456,7 @@ def _embed_all(uri: str, results: list[CellResult], opts: StudyOptions, executor
 
 def _embed_progress(total: int, opts: StudyOptions) -> Any:
     """One stderr line per embedded run (each meta-tests ``tsne_trials`` × ``tsne_tasks`` trials; the whole
-    step took ~145 s on ML1 for four methods without a word, issue #15); None without progress."""
+    step took ~145 s on ML1 for four methods without a word); None without progress."""
     if not opts.progress:
         return None
     width = len(str(total))

@@ -44,7 +44,7 @@ URI_HINT = "use sqlite:///path/mlflow.db or http://host:port"
 
 def check_uri(uri: str) -> None:
     """Refuse, in one line, a tracking URI MLflow cannot open, before anything is built or imported
-    (issue #15: ``foo://bar`` printed MLflow's traceback and exited 1; ``sqlite:/x`` and ``http://``
+    (without it ``foo://bar`` printed MLflow's traceback and exited 1; ``sqlite:/x`` and ``http://``
     with no host failed deep inside SQLAlchemy or urllib). Syntax only: `check_reachable` probes."""
     scheme, sep, rest = uri.partition(":")
     if not sep or not scheme:
@@ -70,7 +70,7 @@ def check_uri(uri: str) -> None:
 
 def check_reachable(uri: str, timeout_s: float = 5.0) -> None:
     """Fail fast with one clear line instead of MLflow's long retry loops (minutes for a server that
-    answers 503, or for a SQLite store in a read-only folder; issue #16). The URI's syntax first."""
+    answers 503, or for a SQLite store in a read-only folder). The URI's syntax first."""
     check_uri(uri)
     if uri.startswith(("http://", "https://")):
         base = uri.rstrip("/")
@@ -157,7 +157,7 @@ def provenance_tags() -> dict[str, str]:
 def create_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str]) -> str:
     """A new run of ``experiment_id`` named ``name``, carrying `provenance_tags` and then ``tags``
     (which win on a clash); its id. Harness runs, tuning studies and trials and study report runs
-    are created here, so none lacks MLflow's Source or Created by (issue #15)."""
+    are created here, so none lacks MLflow's Source or Created by."""
     return str(client.create_run(experiment_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id)
 
 
@@ -247,7 +247,7 @@ def open_report_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str
     A sibling experiment, not the study's own: MLflow's UI, grouping runs by a tag (``method``),
     puts every run without that tag into one "Unassigned" group whose runs it charts one by one
     (MLflow 3.18's group-row utilities, ``isRemainingRunsGroup``; mlflow/mlflow#21129), so a report
-    run there is an entry of every grouped chart (issue #15). No tag or metric of a run keeps it out
+    run there is an entry of every grouped chart. No tag or metric of a run keeps it out
     of a grouping; another experiment does. It stays findable: it sorts next to the study's
     experiment in the UI's list, and the study's experiment says where it is, in its description
     (unless it has one already) and in tag `REPORT_EXPERIMENT_TAG`.

@@ -18,7 +18,7 @@ __all__ = ["IterationLog", "Trainer", "make_trainer"]
 
 
 class Trainer(Protocol):
-    """A training loop of K seeds in lockstep (K = 1 for an ordinary run; issue #11)."""
+    """A training loop of K seeds in lockstep (K = 1 for an ordinary run)."""
 
     num_seeds: int
     iteration: int

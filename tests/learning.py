@@ -55,7 +55,7 @@ def adapted_vs_prior_seeds(
     seeds: Sequence[int] = (0,),
     variant: str = "default",
 ) -> list[LearningResult]:
-    """Train ``seeds`` together (one batched agent, issue #11), then meta-test each seed on its test tasks
+    """Train ``seeds`` together (one batched agent, docs/seeds.md), then meta-test each seed on its test tasks
     with and without inference; one result per seed (``seconds``: the whole batch's)."""
     t0 = time.perf_counter()
     cfgs = [resolve(method, env, seed, "small", variant, {**TOY_LEARNING, **(overrides or {})}) for seed in seeds]

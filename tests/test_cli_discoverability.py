@@ -1,4 +1,4 @@
-"""What a new user sees of the CLI (issue #15): --print-config, --version, help with defaults, choices and
+"""What a new user sees of the CLI: --print-config, --version, help with defaults, choices and
 examples on every flag, variants in `harness list`, one progress convention, one-line errors for
 malformed tracking URIs and for a --set that one method of a study refuses."""
 

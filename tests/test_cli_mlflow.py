@@ -1,4 +1,4 @@
-"""What MLflow shows of a harness run (issue #15): Source and Created-by, a description that says the
+"""What MLflow shows of a harness run: Source and Created-by, a description that says the
 step axis counts env steps, system metrics on (or a tag saying they were switched off), and the status
 line on stderr before the suite is built."""
 

@@ -1,4 +1,4 @@
-"""`harness study tsne` through the CLI (issue #15): a line per embedded run while the latent step
+"""`harness study tsne` through the CLI: a line per embedded run while the latent step
 runs, and the separation score next to the untrained encoder's and the raw context features'."""
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The run diagnostics of issue #12 pinned on hand-made data (docs/metrics.md, Diagnostics)."""
+"""The run diagnostics (replay return, belief, Meta-World progress, the stuck-run and learned-then-lost
+hints) pinned on hand-made data (docs/metrics.md, Diagnostics)."""
 
 from __future__ import annotations
 
@@ -69,7 +70,7 @@ def _curve(values: list[float], every: int = 7_500) -> list[tuple[int, float]]:
 
 
 def test_collapse_hint_flags_a_learned_then_lost_success_curve() -> None:
-    # PEARL faucet-close at small, seed 0 (docs/budgets.md): 1.0 first at 45k, 0.1 and 0.0 at the end
+    # PEARL faucet-close at small, seed 0 (3fa78f5d59acd879, docs/budgets.md): 1.0 first at 45k, 0.1 and 0.0 at the end
     pearl = _curve([0.0, 0.8, 0.9, 1.0, 1.0, 1.0, 1.0, 0.9, 0.8, 0.7, 0.2, 0.3, 0.1, 0.0])
     assert collapse_hint(pearl) == (
         "test success fell from 1.00 at 45,000 env steps to 0.05 over the last two evaluations (learned, then lost)"

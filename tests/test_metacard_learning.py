@@ -11,7 +11,7 @@ from tests.learning import adapted_vs_prior, adapted_vs_prior_seeds
 @pytest.mark.learning
 def test_metacard_adapted_return_beats_prior_only_return_on_point_robot_for_two_seeds_trained_together() -> None:
     # reward-only family, so φ(s, a, s') without z; 40 iterations x 250 gradient steps, seeds 0 and 2 as one
-    # batched agent (issue #11; ~160 s for both, where one seed alone took ~200 CPU s before).
+    # batched agent (~160 s for both, where one seed alone took ~200 CPU s before).
     # measured (returns of 20-step episodes), adapted vs prior-only: seed 0 -10.0 vs -18.2, seed 2 -14.1 vs
     # -17.7. One seed alone (before the seed axis): seed 0 -11.0 vs -18.5, seeds 1, 2 gaps 2.3 and 5.0. At
     # 150 steps per iteration the gaps were 1.8 / 0.9 / 3.2: too close to call, so the test takes 250.

@@ -1,11 +1,11 @@
-"""What ``MetaCARDAgent.losses()`` feeds the loss functions (issue #13): every MetaCARD loss is rebuilt
+"""What ``MetaCARDAgent.losses()`` feeds the loss functions: every MetaCARD loss is rebuilt
 here from the networks and a hand-made batch, without ``metacard.losses`` or ``losses()``, and must
 equal what ``update()`` logs and the gradients it steps with.
 
 The rebuild pins the inputs the formula tests cannot see: φ at s' in L_r, the scaled reward c·r,
 the (1 − d) mask and γ in ψ̂ and in the log p(Q) target, a' ~ π(s', z̄), ã ~ π(s, z̄) in the actor's
 Q, z in the predictions and z̄ in targets and actor, f(φ(s), a) and h(φ(s), φ(s')), λ and β.
-``bench/metacard_mutations.py`` checks that each of the issue's nine wrong inputs fails here.
+``bench/metacard_mutations.py`` checks that each of the nine wrong inputs it lists fails here.
 """
 
 from __future__ import annotations

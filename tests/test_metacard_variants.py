@@ -1,5 +1,5 @@
 """MetaCARD's registered variants (default, no-lcard, full, scale-free) and their selection in studies
-(``harness study ablation --variants ...``, issue #13)."""
+(``harness study ablation --variants ...``)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The paper budget follows each reference's own configs (issue #14): per-method citation tables
+"""The paper budget follows each reference's own configs: per-method citation tables
 (docs and code agree with the resolved config), per-method schedules, `--dry-run`, the walker's dt,
 Meta-World's reward version, variBAD's KL reduction, PPO learning-rate annealing, CCM's InfoNCE phase.
 """

@@ -50,3 +50,34 @@ def test_ci_installs_and_tests_exactly_as_the_readme_says() -> None:
     assert test_command.strip() in ci.splitlines()
     install = install_and_run.split("&&")[1].strip()
     assert install.replace(" -q", "") in [line.replace(" -q", "") for line in ci.splitlines()]
+
+
+WORK_REFERENCES = re.compile(
+    r"\b[Ss]essions?[ -]?[0-9]"  # a numbered work session, or a range of them
+    r"|\b[Tt]his session\b"
+    r"|\b[Ii]ssues? ?#?[0-9]"  # an issue by number, with or without the hash
+    r"|\(#[0-9]+\)"
+    r"|(?<![\w/&#])#[0-9]{1,4}\b"  # a bare number reference; owner/repo#N links and colours pass
+    r"|\b[Pp]lanners?\b"
+    r"|\b[Cc]losing notes?\b"
+)
+"""How the work was organised, which a reader cannot check: the commit, config hash, date or command is."""
+
+
+def _prose_and_code() -> list[Path]:
+    docs = {*ROOT.glob("docs/*.md"), *ROOT.glob("docs/**/*.md"), ROOT / "README.md"}
+    code = {
+        p for d in ("harness", "metacard", "baselines", "reports", "bench", "tests") for p in (ROOT / d).rglob("*.py")
+    }
+    tooling = {ROOT / "noxfile.py", ROOT / "pyproject.toml", ROOT / ".ci" / "run", *ROOT.glob("constraints/*.txt")}
+    return sorted(p for p in docs | code | tooling if p.is_file())
+
+
+def test_docs_and_code_name_no_work_sessions_issue_numbers_or_planning_roles() -> None:
+    found = [
+        f"{p.relative_to(ROOT)}:{i}: {line.strip()}"
+        for p in _prose_and_code()
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if WORK_REFERENCES.search(line)
+    ]
+    assert found == [], "\n".join(found)

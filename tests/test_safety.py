@@ -1,4 +1,4 @@
-"""Safe under concurrency and hostile files (issue #16), against real SQLite MLflow stores and real runs:
+"""Safe under concurrency and hostile files, against real SQLite MLflow stores and real runs:
 one writer per run, weights-only checkpoints checked before a resume, claimed study cells, no
 orphan runs, and one line with exit 2 for every failure."""
 

@@ -1,4 +1,4 @@
-"""The seed axis (issue #11): K seeds trained as one batched agent are K independent lone runs.
+"""The seed axis: K seeds trained as one batched agent are K independent lone runs.
 
 Every SAC-family method is built for seeds 0, 1, 2 together (`MethodSpec.build_seeds`) and alone,
 and fed the same per-seed batches: seed k's logged statistics and its parameters after each update

@@ -1,4 +1,4 @@
-"""The seed axis of the recurrent PPO agents (issue #11): RL² and variBAD built for seeds 0, 1, 2 together
+"""The seed axis of the recurrent PPO agents: RL² and variBAD built for seeds 0, 1, 2 together
 are three lone runs. Seed k's statistics and state after each ``learn`` equal the lone agent's fed the same
 trials; changing one seed's trials leaves the others untouched; acting uses each seed's own networks."""
 

@@ -1,4 +1,4 @@
-"""K seeds of one cell trained in one process (issue #11): each seed's MLflow run, checkpoint and
+"""K seeds of one cell trained in one process: each seed's MLflow run, checkpoint and
 numbers are those of that seed run alone; kills resume all seeds; FINISHED seeds are not retrained."""
 
 from __future__ import annotations

@@ -224,7 +224,7 @@ def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenar
     assert "| PEARL (seed 1) | 12 | 4 |" in result.files["tsne_point-robot.md"].read_text()
 
 
-# ---- seeds as a batch dimension (issue #11): run_grid(batch_seeds=True), --batch-seeds --------------
+# ---- seeds as a batch dimension (docs/seeds.md): run_grid(batch_seeds=True), --batch-seeds ----------
 
 ONE_ITERATION = {"schedule.num_iterations": 1, "schedule.num_train_steps_per_itr": 5}
 

@@ -1,4 +1,4 @@
-"""Success-rate metrics only where a suite defines success (issue #15): Meta-World ML1, the point
+"""Success-rate metrics only where a suite defines success: Meta-World ML1, the point
 robots and the bandit log ``eval/*/success_rate``; MuJoCo, whose steps always report 0, does not,
 and reports show its return without reading a success rate it never logged."""
 

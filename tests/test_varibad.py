@@ -248,7 +248,7 @@ def _stored(buffer: TrialBuffer) -> list[dict[str, torch.Tensor]]:
 
 
 def _fifo(batches: list[TrialBatch], capacity: int) -> list[dict[str, torch.Tensor]]:
-    """The buffer of before #10, a list of trials overwritten in turn: what the device buffer must hold."""
+    """The buffer before ebd24ea, a list of trials overwritten in turn: what the device buffer must hold."""
     trials: list[dict[str, torch.Tensor]] = []
     slot = 0
     for batch in batches:
@@ -287,7 +287,7 @@ def test_vae_batches_are_distinct_trials_padded_to_the_longest_stored() -> None:
     assert sample.num_trials == 3 and sample.obs.shape[2] == 6
     assert sorted(sample.mask[0].sum(1).tolist()) == [4.0, 6.0, 6.0]
     order = torch.randperm(3, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(sample.rew[0], batch.rew[0, order])  # the same draws as before #10, on the device
+    torch.testing.assert_close(sample.rew[0], batch.rew[0, order])  # the same draws as before ebd24ea, on the device
     two = buffer.sample(2, torch.Generator().manual_seed(1))
     assert two.num_trials == 2 and len(set(two.rew[0, :, 0].tolist())) == 2
 

@@ -95,7 +95,7 @@ class TaskSuite(Protocol):
     """Whether the suite defines success (``StepResult.success`` can be 1): Meta-World ML1, the point
     robots (within 0.1 of the goal), the bandit (a pull of the good arm); not MuJoCo, whose steps
     always report 0. Where False no success rate is logged (`harness.protocol.eval_metrics`), since a
-    chart that is 0 by construction reads as a method that never succeeds (issue #15)."""
+    chart that is 0 by construction reads as a method that never succeeds."""
     train_tasks: list[Task]
     test_tasks: list[Task]
 

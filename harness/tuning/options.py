@@ -35,8 +35,8 @@ class StudyOptions:
     device: str = "cpu"
     """Where every trial's runs train (docs/device.md); not part of their config hashes."""
     trial_seeds: bool = False
-    """Train the seeds of one trial and task together in one process as one batched agent (issue #11;
-    `harness.run.run_seeds`) instead of one after another. The objective is the same
+    """Train the seeds of one trial and task together in one process as one batched agent
+    (`harness.run.run_seeds`) instead of one after another. The objective is the same
     (up to float rounding), so it is not part of the study's signature; the intermediate values come in
     another order (docs/tuning.md)."""
 

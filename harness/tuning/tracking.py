@@ -12,7 +12,7 @@ from mlflow.entities import Param, RunTag
 from mlflow.tracking import MlflowClient
 
 # the race-safe one (store lock, create-or-get, artifacts beside a SQLite store): tuning workers
-# start at once and would otherwise race MLflow's migrations and create_experiment (issue #16)
+# start at once and would otherwise race MLflow's migrations and create_experiment
 from harness.tracking import create_run, open_experiment
 from harness.tuning.space import TuneSpec
 

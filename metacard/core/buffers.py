@@ -3,7 +3,7 @@
 All tasks share one tensor ``[tasks, allocated, F]`` on the device, a transition packed whole in a
 row of F = O + A + 1 + O + 1 floats (obs, act, rew, next_obs, terminated), so a sample never
 crosses an episode boundary and a meta-batch is one gather: a gradient step copies nothing
-between host and device (issue #10). Storage grows on demand (doubling, for all tasks together)
+between host and device (docs/device.md). Storage grows on demand (doubling, for all tasks together)
 up to ``capacity`` per task: PEARL's 1e6 per task would need tens of GB preallocated for 50 ML1
 goals. Sizes and write positions are kept on the host too, so no decision here reads the device.
 """

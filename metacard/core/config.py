@@ -153,7 +153,7 @@ def with_overrides(cfg: Any, overrides: dict[str, Any]) -> Any:
 
 def check_finite(cfg: Any, prefix: str = "") -> None:
     """Every float of a nested config (tuples included) is finite: one generic check instead of one per
-    field, since inf or nan in any coefficient only surfaces later as NaN metrics of a FINISHED run (#16)."""
+    field, since inf or nan in any coefficient only surfaces later as NaN metrics of a FINISHED run."""
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         key = f"{prefix}{f.name}"

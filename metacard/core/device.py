@@ -1,4 +1,4 @@
-"""Where a run's tensors live and in what precision they are computed (issue #10).
+"""Where a run's tensors live and in what precision they are computed.
 
 The contract every method follows (docs/device.md):
 - an agent's device is its training generator's (``generator.device``): networks are initialised

@@ -36,7 +36,7 @@ class MethodSpec:
     """Suite options the method needs, applied before the user's (the oracle's ``observe_task``)."""
 
     def build_seeds(self, cfg: Any, obs_dim: int, act_dim: int, seeds: Sequence[int], device: torch.device) -> Any:
-        """One agent training ``seeds`` together (issue #11): each seed built exactly as a lone run builds it
+        """One agent training ``seeds`` together (docs/seeds.md): each seed built exactly as a lone run builds it
         (weights from ``seed_torch_init(seed)``, training stream ``torch_stream(seed, "train")``), then merged
         along the seed axis. One seed is the ordinary agent."""
         agents = []

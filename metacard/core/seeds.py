@@ -1,4 +1,4 @@
-"""The seed axis (issue #11): K seeds of one configuration trained as one batched network.
+"""The seed axis: K seeds of one configuration trained as one batched network.
 
 Every network (the SAC family's here and in `metacard.core.nets`, the recurrent PPO agents' in
 `baselines.recurrent`) holds its parameters with a leading seed axis ``[K, ...]`` and every tensor of

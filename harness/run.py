@@ -84,6 +84,8 @@ def _tags(cfg: RunConfig) -> dict[str, str]:
         "mlflow.note.content": f"{cfg.method} ({cfg.variant}) on {cfg.env}, seed {cfg.seed}, budget {cfg.budget}."
         " Metric steps (the charts' Step axis) are training environment steps summed over tasks; docs/metrics.md.",
         "kind": "run",
+        # group by cell in MLflow's UI for one line per method and variant of one env (README)
+        "cell": f"{cfg.env}/{cfg.method}/{cfg.variant}",
         "method": cfg.method,
         "variant": cfg.variant,
         "env": cfg.env,
@@ -95,6 +97,12 @@ def _tags(cfg: RunConfig) -> dict[str, str]:
         "torch_threads": str(cfg.threads),
         **provenance(),
     }
+
+
+def run_name(cfg: RunConfig) -> str:
+    """``metacard-no-lcard-door-close-s0``: method, variant unless default, env and seed."""
+    variant = "" if cfg.variant == "default" else f"-{cfg.variant}"
+    return f"{cfg.method}{variant}-{cfg.env}-s{cfg.seed}"
 
 
 def _device_tags(device: torch.device, cfg: RunConfig) -> dict[str, str]:
@@ -262,7 +270,7 @@ def _train_batch(
             else:
                 _end_orphans(tracker, c, path)
                 tags = {**_tags(c), **_device_tags(device, c), CHECKPOINT_TAG: str(path.resolve()), **opts.tags}
-                tracker.start(f"{c.method}-{c.env}-s{c.seed}", tags, {**c.params(), "device": str(device)})
+                tracker.start(run_name(c), tags, {**c.params(), "device": str(device)})
             started.append(tracker)
         # iteration 0 before any training: a kill from here on leaves a resumable run, never an orphan
         _save_all(cfgs, trackers, trainer, paths, only=[got is None for *_, got in batch])

@@ -172,6 +172,10 @@ def git_sha() -> str:
         return "unknown"
 
 
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_TAGS = {EXPERIMENT_KIND_TAG: "custom_model_development"}
+"""Set on every experiment the harness creates: MLflow 3's UI then opens it in its model-training view (runs,
+charts), not the GenAI view it infers for experiments without the tag ("Send your first trace")."""
 STORE_LOCK_TIMEOUT_S = 120.0
 """Longest wait for another process creating the same new SQLite store (its migrations take ~2 s)."""
 END_REASON_TAG = "harness.end_reason"
@@ -218,7 +222,9 @@ def _create_or_get(client: MlflowClient, uri: str, experiment: str, attempts: in
         if exp is not None:
             return exp.experiment_id
         try:
-            return client.create_experiment(experiment, artifact_location=_artifact_location(uri, experiment))
+            return client.create_experiment(
+                experiment, artifact_location=_artifact_location(uri, experiment), tags=EXPERIMENT_TAGS
+            )
         except Exception:  # noqa: BLE001 - a concurrent creator won (MLflow's error type depends on the store)
             if attempt == attempts - 1:
                 raise

@@ -171,6 +171,7 @@ def _tags(record: dict[str, Any], path: str) -> dict[str, str]:
     tags.update({tag: str(record["host"][name]) for name, tag in HOST_TAGS.items() if record["host"].get(name)})
     tags.update({f"{VERSION_TAG_PREFIX}{k}": str(v) for k, v in record["versions"].items()})
     tags[SOURCE_TAG] = "results"
+    tags["cell"] = f"{record['env']}/{record['method']}/{record['variant']}"
     imported = {
         "path": path,
         "source_run_id": record["source"]["run_id"],
@@ -232,7 +233,8 @@ def import_records(
     client = MlflowClient(tracking_uri=tracking_uri)
     with _tracking_errors(tracking_uri):
         found = client.get_experiment_by_name(experiment)
-        experiment_id = found.experiment_id if found else client.create_experiment(experiment)
+        tags = {"mlflow.experimentKind": "custom_model_development"}  # MLflow 3's model-training view
+        experiment_id = found.experiment_id if found else client.create_experiment(experiment, tags=tags)
         present = {
             run.data.tags.get("config_hash")
             for run in _search_runs(client, [experiment_id], include_unfinished=True)

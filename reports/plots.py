@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
+from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 
 from reports.errors import ReportInputError
@@ -46,6 +47,8 @@ class CurveBand:
     low: np.ndarray  # [P]
     high: np.ndarray  # [P]
     n_seeds: int
+    measured: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Indices into ``steps`` of the grid points some seed evaluated at: the only points that get markers."""
 
 
 def curve_band(
@@ -62,10 +65,13 @@ def curve_band(
     stop = min(group["step"].iloc[-1] for group in per_seed)
     if stop < start:
         raise ReportInputError("the seeds' evaluation steps do not overlap")
-    grid = np.linspace(start, stop, num_points) if stop > start else np.array([float(start)])  # [P]
+    evaluated = np.unique(np.concatenate([group["step"].to_numpy(dtype=float) for group in per_seed]))
+    evaluated = evaluated[(evaluated >= start) & (evaluated <= stop)]
+    line = np.linspace(start, stop, num_points) if stop > start else np.array([float(start)])
+    grid = np.union1d(line, evaluated)  # [P]: the interpolation grid and every evaluated step
     values = np.stack([np.interp(grid, group["step"], group["value"]) for group in per_seed]) * scale  # [S, P]
     mean, low, high = t_interval(values, alpha)
-    return CurveBand(grid, mean, low, high, len(per_seed))
+    return CurveBand(grid, mean, low, high, len(per_seed), np.searchsorted(grid, evaluated))
 
 
 def _grid(n_panels: int, panel_size: tuple[float, float] = (2.4, 1.9)) -> tuple[Figure, list[Axes]]:
@@ -84,15 +90,18 @@ def _grid(n_panels: int, panel_size: tuple[float, float] = (2.4, 1.9)) -> tuple[
 def _draw(
     axes: Axes, band: CurveBand, label: str, style: LineStyle, bounds: tuple[float, float] | None, rank: float
 ) -> None:
-    """One line and band; ``rank`` in [0, 1) shifts the line's markers along the curve, so
-    identical curves show every method's markers side by side instead of one on top."""
+    """One line and band. Markers sit only on evaluated steps (``band.measured``); the line interpolates between
+    them. The band is outlined in the line's dash style, so overlapping bands stay apart. ``rank`` in [0, 1)
+    shrinks later lines' markers a little, so identical curves still show each method's marker."""
     low, high = (band.low, band.high) if bounds is None else (np.clip(band.low, *bounds), np.clip(band.high, *bounds))
-    every = max(1, len(band.steps) // 6)
     axes.plot(
         band.steps, band.mean, color=style.colour, linestyle=style.dashes, marker=style.marker,
-        markevery=(int(rank * every), every), label=figure_text(label),
+        markevery=[int(i) for i in band.measured], markersize=5.0 - 2.0 * rank, label=figure_text(label),
     )  # fmt: skip
-    axes.fill_between(band.steps, low, high, color=style.colour, alpha=0.15, linewidth=0)
+    axes.fill_between(
+        band.steps, low, high, facecolor=to_rgba(style.colour, 0.12), edgecolor=to_rgba(style.colour, 0.6),
+        linewidth=0.5, linestyle=style.dashes,
+    )  # fmt: skip
 
 
 def _panels(

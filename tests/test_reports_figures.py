@@ -77,9 +77,11 @@ def test_learning_curves_figure(tmp_path: Path) -> None:
     pearl, metacard = success.get_lines()
     assert to_hex(pearl.get_color()) == METHOD_STYLES["pearl"].colour.lower()
     assert to_hex(metacard.get_color()) == METHOD_STYLES["metacard"].colour.lower()
-    # the two curves coincide (all 0): dashes and shifted markers keep both visible
-    assert pearl.get_linestyle() != metacard.get_linestyle()
-    assert pearl.get_markevery()[0] != metacard.get_markevery()[0]
+    # the two curves coincide (all 0): dashes, markers and marker sizes keep both visible; markers only where
+    # an evaluation was (both methods evaluated at the same steps)
+    assert pearl.get_linestyle() != metacard.get_linestyle() and pearl.get_marker() != metacard.get_marker()
+    assert pearl.get_markersize() > metacard.get_markersize()
+    assert pearl.get_markevery() == metacard.get_markevery()
     assert success.title.get_fontsize() == 9  # style.RC, not matplotlib's 12
 
 

@@ -74,3 +74,22 @@ def test_ablation_pairs_metacard_variants() -> None:
     assert [line.get_label() for line in panel.get_lines()] == ["MetaCARD", without]
     with pytest.raises(ReportInputError, match="no env has"):
         plot_ablation(_grid_curves(), variants=("default", "no-such-variant"))
+
+
+def test_markers_sit_only_on_evaluated_steps() -> None:
+    # two evaluations: two markers, at exactly those steps, however fine the interpolation grid
+    curves = _curve("pearl", "default", "door-close", "metaworld-ml1", 0, [22_500, 30_000], [0.2, 0.6])
+    band = curve_band(curves, num_points=100)
+    assert len(band.steps) == 100 and band.steps[band.measured].tolist() == [22_500, 30_000]
+    figure = plot_learning_curves(curves, ["door-close"], title="t")
+    (line,) = [line for line in figure.axes[0].lines if line.get_marker() not in (None, "None", "")]
+    marked = np.asarray(line.get_xdata())[line.get_markevery()]
+    assert marked.tolist() == [22_500, 30_000]
+    # seeds evaluated at different steps: every step some seed evaluated inside the common range is marked
+    two = pd.concat(
+        [
+            _curve("pearl", "default", "e", "toy", 0, [0, 100, 200], [0, 1, 2]),
+            _curve("pearl", "default", "e", "toy", 1, [50, 150, 250], [0, 1, 2]),
+        ]
+    )
+    assert curve_band(two, num_points=7).steps[curve_band(two, num_points=7).measured].tolist() == [50, 100, 150, 200]

@@ -20,13 +20,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from harness.catalog import BUDGETS
 from harness.protocol import ProtocolConfig
 from harness.schedule import OffPolicySchedule, OnPolicySchedule
 from harness.suites import ML1_TASKS, TOY_ENVS, SuiteOptions, task_changes
 from metacard.core.config import with_overrides
 
 Budget = Literal["smoke", "small", "paper"]
-BUDGETS: tuple[str, ...] = ("smoke", "small", "paper")
 SuiteKind = Literal["metaworld-ml1", "mujoco", "toy"]
 Family = Literal["off-policy", "on-policy"]
 SMALL_GRAD_STEPS = 100_000

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from harness.budgets import BUDGETS
+from harness.catalog import BUDGETS, METHOD_VARIANTS
 from harness.diagnostics import collapse_hint, verdict
 
 STUDIES = ("paper_table", "ablation", "tsne")  # harness.study.STUDY_NAMES, without its imports at parse time
@@ -72,7 +72,7 @@ class _Version(argparse.Action):
 def version_line() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
-    from harness.tracking import git_sha
+    from harness.provenance import git_sha
 
     try:
         installed = version(PACKAGE)
@@ -104,13 +104,11 @@ def _choices(values: Any) -> str:
 
 def _help_texts() -> dict[str, str]:
     """Help for the flags that name registered things, from the registries themselves."""
-    from harness.registry import get_method, method_names
     from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
 
-    variants = {m: tuple(get_method(m).variants) for m in method_names()}
-    several = "; ".join(f"{m}: {_choices(v)}" for m, v in variants.items() if len(v) > 1)
+    several = "; ".join(f"{m}: {_choices(v)}" for m, v in METHOD_VARIANTS.items() if len(v) > 1)
     return {
-        "method": f"one of: {_choices(method_names())}",
+        "method": f"one of: {_choices(METHOD_VARIANTS)}",
         "env": f"Meta-World ML1: {_choices(ML1_ENVS)}; ML1 controls: {_choices(ML1_CONTROL_ENVS)};"
         f" MuJoCo: {_choices(MUJOCO_ENVS)}; toys: {_choices(TOY_ENVS)}",
         "budget": f"one of: {_choices(BUDGETS)}",
@@ -309,7 +307,7 @@ def _add_tune_parser(sub: Any, texts: dict[str, str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from harness.tracking import SOURCE_ENV
+    from harness.provenance import SOURCE_ENV
 
     # MLflow's Source of every run this command creates, in this process and its workers
     before = os.environ.get(SOURCE_ENV)
@@ -448,12 +446,11 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 def _list() -> str:
     """``harness list``: methods with their variants, envs by suite, budgets."""
-    from harness.registry import get_method, method_names
     from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, MUJOCO_ENVS, TOY_ENVS
 
-    width = max(map(len, method_names()))
+    width = max(map(len, METHOD_VARIANTS))
     lines = ["methods (variants):"]
-    lines += [f"  {m:<{width}}  {' '.join(get_method(m).variants)}" for m in method_names()]
+    lines += [f"  {m:<{width}}  {' '.join(variants)}" for m, variants in METHOD_VARIANTS.items()]
     lines += ["envs:", f"  Meta-World ML1: {' '.join(ML1_ENVS)}"]
     lines += [f"  ML1 controls (goal hidden from a memoryless policy): {' '.join(ML1_CONTROL_ENVS)}"]
     lines += [f"  MuJoCo: {' '.join(MUJOCO_ENVS)}"]

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import functools
 import platform
+import subprocess
 from importlib import metadata
+from pathlib import Path
 
 LIBRARIES = ("torch", "numpy", "metaworld", "mujoco", "gymnasium", "mlflow")
 """The libraries whose versions can change a run's numbers (tag ``version.<name>``)."""
@@ -36,3 +38,18 @@ def provenance() -> dict[str, str]:
     tags = {"host.cpu_model": cpu_model(), "host.python": platform.python_version()}
     tags.update({f"version.{name}": _version(name) for name in LIBRARIES})
     return tags
+
+
+SOURCE_ENV = "HARNESS_SOURCE_NAME"
+"""The harness command a process serves (set by `harness.cli.main`; worker processes inherit it)."""
+
+
+def git_sha() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).resolve().parent
+        )
+        sha = out.stdout.strip()
+        return sha or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"

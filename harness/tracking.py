@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import getpass
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,6 +22,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from harness.locks import FileLock, LockBusy
+from harness.provenance import SOURCE_ENV, git_sha  # noqa: F401 - git_sha is part of this module's API
 
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics
 MAX_PARAMS = 100  # and on params
@@ -124,10 +124,6 @@ def _artifact_location(uri: str, experiment: str) -> str | None:
     return (sqlite_path(uri).parent.resolve() / "mlartifacts" / safe).as_uri()
 
 
-SOURCE_ENV = "HARNESS_SOURCE_NAME"
-"""The harness command a process serves (set by `harness.cli.main`; worker processes inherit it)."""
-
-
 def source_name() -> str:
     """What MLflow shows as a run's Source (tag ``mlflow.source.name``): the harness command that made
     it ("harness run", "harness study tsne", "harness tune"), else the script's name (e.g. "pytest")."""
@@ -159,17 +155,6 @@ def create_run(client: MlflowClient, experiment_id: str, name: str, tags: Mappin
     (which win on a clash); its id. Harness runs, tuning studies and trials and study report runs
     are created here, so none lacks MLflow's Source or Created by."""
     return str(client.create_run(experiment_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id)
-
-
-def git_sha() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).resolve().parent
-        )
-        sha = out.stdout.strip()
-        return sha or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"

@@ -1,0 +1,38 @@
+"""`harness --help`, `--version` and `list` answer without importing torch, MLflow, Meta-World or MuJoCo; the
+light catalog they read holds the same names as the registries."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness import budgets
+from harness.catalog import BUDGETS, METHOD_VARIANTS
+from harness.registry import get_method, method_names
+
+ROOT = Path(__file__).parents[1]
+HEAVY = ("torch", "mlflow", "metaworld", "mujoco", "gymnasium", "pandas")
+
+
+def test_the_catalog_is_the_registry() -> None:
+    assert tuple(METHOD_VARIANTS) == method_names()
+    assert {m: tuple(get_method(m).variants) for m in method_names()} == METHOD_VARIANTS
+    assert budgets.BUDGETS == BUDGETS
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["--version"], ["list"], ["run", "--help"], ["envs"]])
+def test_cli_answers_without_heavy_imports(argv: list[str]) -> None:
+    code = (
+        "import sys\n"
+        "from harness.cli import main\n"
+        "try:\n"
+        f"    main({argv!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        f"print('LOADED', [m for m in {HEAVY!r} if m in sys.modules])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert done.stdout.strip().splitlines()[-1] == "LOADED []"

@@ -157,3 +157,21 @@ def test_offpolicy_iteration_logs_the_diagnostics() -> None:
         per_task.append(returns_to_go(scale * rew, lengths, gamma).mean())
     assert m["diag/replay_return"] == pytest.approx(np.mean(per_task), rel=1e-6)
     assert m["diag/log_pi_above_uniform"] == pytest.approx(m["train/log_pi_mean"] + probe.act_dim * math.log(2.0))
+
+
+def test_ml1_logs_only_the_diagnostics_a_task_measures() -> None:
+    # door-close hard-codes near_object = 0 and grasp_success = 1 (metaworld/envs/sawyer_door_close_v3.py):
+    # logging them read as "grasped without reaching"; faucet-close hard-codes grasp_success only
+    seen = {}
+    for env in ("door-close", "faucet-close", "button-press"):
+        suite = make_suite(env, 0)
+        one = suite.make_env()
+        one.set_task(suite.test_tasks[0])
+        one.reset(0)
+        seen[env] = set(one.step(np.zeros(4, np.float32)).diagnostics)
+        one.close()
+    assert seen == {
+        "door-close": {"obj_to_target"},
+        "faucet-close": {"obj_to_target", "near_object"},
+        "button-press": {"obj_to_target", "near_object", "grasp_success"},
+    }

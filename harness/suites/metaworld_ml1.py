@@ -23,6 +23,16 @@ OBS_DIM = 39
 ACT_DIM = 4
 STEP_DIAGNOSTICS = ("obj_to_target", "near_object", "grasp_success")
 """Meta-World's own progress signals, reduced per eval episode (docs/metrics.md)."""
+NOT_MEASURED: dict[str, tuple[str, ...]] = {
+    "door-close": ("near_object", "grasp_success"),  # both set to the constants 0.0 and 1.0
+    "faucet-close": ("grasp_success",),  # 1.0
+    "handle-press": ("grasp_success",),  # 1.0
+    "plate-slide": ("grasp_success",),  # 0.0
+    "plate-slide-back": ("grasp_success",),  # 0.0
+    "reach": ("near_object", "grasp_success"),  # near_object is the hand-goal distance, grasp_success 1.0
+}
+"""Diagnostics a task's ``evaluate_state`` does not measure, so they are not logged for it: Meta-World 3.1.2,
+``metaworld/envs/sawyer_<task>_v3.py`` (a constant, or on reach a distance under an indicator's name)."""
 V1_REWARD_WARNING = (
     "suite.ml1_reward_version=v1: Meta-World's 2020 reward functions pay only while the fingers are within 0.05 m"
     " of the object, which v3's scripted experts mostly are not when they succeed, so the success-gated reward is"
@@ -79,10 +89,13 @@ class ML1Env:
     obs_dim = OBS_DIM
     act_dim = ACT_DIM
 
-    def __init__(self, env: Any, reward_mode: str, observe_task: bool = False) -> None:
+    def __init__(
+        self, env: Any, reward_mode: str, observe_task: bool = False, diagnostics: tuple[str, ...] = STEP_DIAGNOSTICS
+    ) -> None:
         self._env = env
         self._sparse = reward_mode == "sparse"
         self._observe_task = observe_task
+        self._diagnostics = diagnostics
         self._task_set = False
 
     def set_task(self, task: Task) -> None:
@@ -110,7 +123,7 @@ class ML1Env:
             terminated=bool(terminated),
             truncated=bool(truncated),
             success=success,
-            diagnostics={k: float(info[k]) for k in STEP_DIAGNOSTICS if k in info},
+            diagnostics={k: float(info[k]) for k in self._diagnostics if k in info},
         )
 
     def _v2_info(self, obs: np.ndarray, action: np.ndarray) -> dict[str, Any]:
@@ -148,4 +161,5 @@ class ML1Suite:
         # train_classes and test_classes are the same dict in ML1, so one class serves both splits.
         env_cls = self._ml1.train_classes[self._v3_name]
         env = env_cls(reward_function_version=self._options.ml1_reward_version)
-        return ML1Env(env, self._options.ml1_reward, self._options.observe_task)
+        measured = tuple(k for k in STEP_DIAGNOSTICS if k not in NOT_MEASURED.get(self.info.env, ()))
+        return ML1Env(env, self._options.ml1_reward, self._options.observe_task, measured)

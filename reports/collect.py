@@ -82,7 +82,9 @@ def _experiments(client: MlflowClient, experiment_names: Sequence[str] | None) -
         for name in experiment_names:
             experiment = client.get_experiment_by_name(name)
             if experiment is None:
-                raise ReportInputError(f"no experiment named {name!r} in the store")
+                have = sorted(_experiments(client, None).values())
+                shown = ", ".join(have[:10]) + (f" and {len(have) - 10} more" if len(have) > 10 else "")
+                raise ReportInputError(f"no experiment named {name!r} in the store; it has: {shown or 'none'}")
             found[experiment.experiment_id] = name
         return found
     found, token = {}, None

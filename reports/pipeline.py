@@ -40,7 +40,7 @@ from reports.labels import (
     suite_short_name,
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
-from reports.render import MISSING, to_html, to_latex, to_markdown
+from reports.render import MISSING, to_csv, to_html, to_latex, to_markdown
 from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
@@ -147,8 +147,18 @@ def _write_table1(
         "table1.md": _write(out_dir / "table1.md", markdown(tables)),
         "table1.tex": _write(out_dir / "table1.tex", "\n".join(to_latex(t) for _, t in tables)),
         "table1.html": _write(out_dir / "table1.html", "\n".join(to_html(t) for _, t in tables)),
+        "table1.csv": _write(out_dir / "table1.csv", _csv(tables)),
         "adaptation.md": _write(out_dir / "adaptation.md", markdown(gains)),
     }
+
+
+def _csv(tables: list[tuple[str, Any]]) -> str:
+    """Every block's cells in one CSV, with a leading ``block`` column."""
+    lines = []
+    for n, (title, table) in enumerate(tables):
+        body = to_csv(table).splitlines()
+        lines += (["block," + body[0]] if n == 0 else []) + [f'"{title}",{line}' for line in body[1:]]
+    return "\n".join(lines) + "\n"
 
 
 def render_all(

@@ -184,3 +184,21 @@ def to_html(table: Table) -> str:
         lines.append(f'<tfoot><tr><td colspan="{width}">{notes}</td></tr></tfoot>')
     lines += ["</table>", "</body>", "</html>"]
     return "\n".join(lines) + "\n"
+
+
+def to_csv(table: Table) -> str:
+    """One line per cell: ``row,group,subcolumn,text,value,best`` (RFC 4180 quoting), for spreadsheets and
+    scripts; ``value`` is the number the cell ranks by (empty when missing), ``group`` keeps its mark."""
+    import csv
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["row", "group", "subcolumn", "text", "value", "best"])
+    for row in table.rows:
+        keys = [(g, s) for g in table.groups for s in table.subcolumns]
+        for (group, sub), cell in zip(keys, row.cells, strict=True):
+            writer.writerow(
+                [row.label, group, sub, cell.text, "" if cell.value is None else repr(cell.value), cell.best]
+            )
+    return buffer.getvalue()

@@ -126,6 +126,6 @@ def test_overrides_are_typed_and_refuse_unknown_keys() -> None:
         with_overrides(EncoderConfig(), {"kl_wieght": 1})
     with pytest.raises(ValueError, match="kl_weight must be >= 0"):
         with_overrides(EncoderConfig(), {"kl_weight": -1})
-    with pytest.raises(ValueError, match="must be a int"):
+    with pytest.raises(ValueError, match="must be an int"):
         with_overrides(DataConfig(), {"meta_batch": "many"})
     assert flatten(DataConfig())["meta_batch"] == 16

@@ -138,7 +138,7 @@ def test_load_runs_includes_unfinished_only_on_request(store: str) -> None:
 
 
 def test_load_runs_rejects_unknown_experiment_and_missing_store(store: str, tmp_path: Path) -> None:
-    with pytest.raises(ReportInputError, match="no experiment named 'nope'"):
+    with pytest.raises(ReportInputError, match="no experiment named 'nope' in the store; it has: .*paper-table"):
         load_runs(store, ["nope"])
     with pytest.raises(ReportInputError, match="no MLflow store at"):
         load_runs(f"sqlite:///{tmp_path / 'absent.db'}")
@@ -345,7 +345,8 @@ def test_difference_of_means_interval_is_exact_for_constant_arms_and_moves_with_
 def test_render_all_writes_tables_and_figures(store: str, tmp_path: Path) -> None:
     written = render_all(store, tmp_path / "out", [EXPERIMENT], budget="small", reps=200)
     figures = {f"{stem}.{ext}" for stem in ("curves_ml1", "curves_mujoco", "ablation") for ext in ("pdf", "png")}
-    tables = {"table1.md", "table1.tex", "table1.html", "adaptation.md", "aggregate.md", "ablation.md", "captions.md"}
+    tables = {"table1.md", "table1.tex", "table1.html", "table1.csv", "adaptation.md", "aggregate.md", "ablation.md"}
+    tables |= {"captions.md"}
     assert set(written) == tables | figures
     runs = load_runs(store, [EXPERIMENT])
     runs = runs[runs["budget"] == "small"]
@@ -390,6 +391,7 @@ def test_cli_table_prints_written_files(store: str, tmp_path: Path, capsys) -> N
         "captions.md",
         "curves_ml1.pdf",
         "curves_ml1.png",
+        "table1.csv",
         "table1.html",
         "table1.md",
         "table1.tex",

@@ -136,7 +136,8 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         try:
             out = hint(value)
         except ValueError:
-            raise ValueError(f"{key} must be a {hint.__name__}, got {value!r}") from None
+            article = "an" if hint.__name__[0] in "aeiou" else "a"
+            raise ValueError(f"{key} must be {article} {hint.__name__}, got {value!r}") from None
         # before the field's own range check, which would call nan "not >= 0"
         check(hint is not float or math.isfinite(out), f"{key} must be finite, got {out}")
         return out

@@ -16,6 +16,8 @@ the old or the new file, and two writers never share a temporary file.
 
 from __future__ import annotations
 
+import errno
+import io
 import os
 import pickle
 import tempfile
@@ -89,17 +91,26 @@ def decode(state: Any) -> Any:
 
 
 def save(path: Path, meta: Meta, trainer_state: Mapping[str, Any]) -> None:
-    """Write atomically; an unwritable or full folder raises `CheckpointError`."""
+    """Write atomically; an unwritable or full folder, or a write that stops part-way, raises `CheckpointError`
+    and leaves the previous checkpoint as it was and no temporary file.
+
+    The archive is serialised in memory first, so every failure of the disk is an ``OSError`` of `_write_all`
+    (torch's own writer reports a full disk as ``RuntimeError: [enforce fail at inline_container.cc] unexpected
+    pos``, which no caller can tell from a bug)."""
     payload = {"format": FORMAT, "meta": asdict(meta), "trainer": encode(trainer_state)}
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getbuffer()
     tmp: str | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes it private; a checkpoint gets the usual mode
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes it private; a checkpoint gets the usual mode
+            _write_all(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
         tmp = None
     except OSError as e:
@@ -107,6 +118,16 @@ def save(path: Path, meta: Meta, trainer_state: Mapping[str, Any]) -> None:
     finally:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
+
+
+def _write_all(fd: int, data: memoryview) -> None:
+    """Every byte of ``data`` to ``fd``; a write that makes no progress is a full disk (``OSError``)."""
+    done = 0
+    while done < len(data):
+        n = os.write(fd, data[done:])
+        if n <= 0:
+            raise OSError(errno.ENOSPC, f"short write: {done} of {len(data)} bytes")
+        done += n
 
 
 def load(path: Path, map_location: str | torch.device = "cpu") -> tuple[Meta, dict[str, Any]]:

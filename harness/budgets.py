@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from harness.catalog import BUDGETS
+from harness.catalog import BUDGETS, unknown
 from harness.protocol import ProtocolConfig
 from harness.schedule import OffPolicySchedule, OnPolicySchedule
 from harness.suites import ML1_TASKS, TOY_ENVS, SuiteOptions, task_changes
@@ -35,7 +35,7 @@ SMALL_GRAD_STEPS = 100_000
 
 def check_budget(budget: str) -> None:
     if budget not in BUDGETS:
-        raise ValueError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
+        raise ValueError(unknown("budget", budget, BUDGETS))
 
 
 # ---- the paper budget's rows -----------------------------------------------------------------

@@ -7,6 +7,9 @@ answer without importing torch, MLflow, Meta-World or MuJoCo. The variants are a
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 BUDGETS: tuple[str, ...] = ("smoke", "small", "paper")
 
 METHOD_VARIANTS: dict[str, tuple[str, ...]] = {
@@ -20,3 +23,12 @@ METHOD_VARIANTS: dict[str, tuple[str, ...]] = {
     "oracle": ("default",),
 }
 """Method -> its variants, in the registry's order (`harness.registry.METHOD_MODULES`)."""
+
+
+def unknown(kind: str, name: str, valid: Iterable[str], where: str = "") -> str:
+    """``unknown env 'door-clsoe' (did you mean door-close?); valid: ...``: the one line every bad name gets;
+    ``where`` follows the name (`` for pearl``)."""
+    valid = list(valid)
+    close = difflib.get_close_matches(name, valid, n=1, cutoff=0.6)
+    hint = f" (did you mean {close[0]}?)" if close else ""
+    return f"unknown {kind} {name!r}{where}{hint}; valid: {', '.join(valid)}"

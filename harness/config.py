@@ -15,6 +15,7 @@ from harness.budgets import (
     schedule_for,
     suite_options_for,
 )
+from harness.catalog import unknown
 from harness.protocol import ProtocolConfig
 from harness.registry import get_method
 from harness.suites import SuiteOptions, suite_kind, task_changes
@@ -85,7 +86,7 @@ def resolve(
     spec = get_method(method)
     kind = suite_kind(env)
     check_budget(budget)
-    check(variant in spec.variants, f"unknown variant {variant!r} for {method}; valid: {', '.join(spec.variants)}")
+    check(variant in spec.variants, unknown("variant", variant, spec.variants, f" for {method}"))
     algo = spec.for_task_family(spec.config_cls(), task_changes(env))
     algo = with_overrides(algo, dict(spec.budget_overrides.get(budget, {})))
     horizon = DEFAULT_HORIZON[kind]

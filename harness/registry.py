@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 
+from harness.catalog import unknown
 from metacard.core.method import MethodSpec
 
 METHOD_MODULES: dict[str, str] = {
@@ -24,6 +25,6 @@ def method_names() -> tuple[str, ...]:
 
 def get_method(name: str) -> MethodSpec:
     if name not in METHOD_MODULES:
-        raise ValueError(f"unknown method {name!r}; valid: {', '.join(METHOD_MODULES)}")
+        raise ValueError(unknown("method", name, METHOD_MODULES))
     spec: MethodSpec = importlib.import_module(METHOD_MODULES[name]).METHOD
     return spec

@@ -36,3 +36,15 @@ def test_cli_answers_without_heavy_imports(argv: list[str]) -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert done.stdout.strip().splitlines()[-1] == "LOADED []"
+
+
+def test_a_misspelt_name_gets_the_closest_valid_one() -> None:
+    from harness.catalog import unknown
+
+    assert unknown("method", "peral", METHOD_VARIANTS) == (
+        "unknown method 'peral' (did you mean pearl?); valid: pearl, rl2, varibad, metacard, sfc, ccm, sac, oracle"
+    )
+    assert unknown("budget", "huge", BUDGETS) == "unknown budget 'huge'; valid: smoke, small, paper"
+    assert unknown("variant", "no-lcrd", METHOD_VARIANTS["metacard"], " for metacard").startswith(
+        "unknown variant 'no-lcrd' for metacard (did you mean no-lcard?)"
+    )

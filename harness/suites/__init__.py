@@ -58,7 +58,9 @@ def task_changes(name: str) -> Literal["reward", "dynamics", "both"]:
 
 def check_env(name: str) -> None:
     if name not in ALL_ENVS:
-        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ALL_ENVS)}")
+        from harness.catalog import unknown
+
+        raise ValueError(unknown("env", name, ALL_ENVS))
 
 
 @dataclass(frozen=True)

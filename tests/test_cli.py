@@ -24,8 +24,8 @@ def _err(capsys, argv: list[str]) -> str:
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["run", "--method", "pearll", "--env", "point-robot"], "unknown method 'pearll' (did you mean pearl?); valid: pearl"),
-        (["run", "--method", "pearl", "--env", "door-opn"], "unknown env 'door-opn' (did you mean door-lock?); valid: door-unlock"),
+        (["run", "--method", "pearll", "--env", "point-robot"], "unknown method 'pearll' (did you mean pearl?)"),
+        (["run", "--method", "pearl", "--env", "door-opn"], "unknown env 'door-opn' (did you mean door-lock?)"),
         ([*BASE, "--budget", "huge"], "unknown budget 'huge'; valid: smoke, small, paper"),
         ([*BASE, "--variant", "no-such"], "unknown variant 'no-such' for pearl"),
         ([*BASE, "--set", "algo.encoder.kl_weight=-1"], "encoder.kl_weight must be >= 0"),

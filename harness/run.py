@@ -7,7 +7,10 @@ logged are not logged again. A run already FINISHED with the same config hash is
 Safety: a lock per run folder admits one writer; the first checkpoint is written at
 iteration 0, before any training; a checkpoint is resumed only if its config hash, format and
 experiment match, and a RUNNING run whose lock is free (its process died) is marked KILLED,
-then resumed. Runs the harness ends early carry the reason in tag ``harness.end_reason``.
+then resumed. Runs the harness ends early carry the reason in tag ``harness.end_reason``. A tracking
+server that fails mid-run (`harness.tracking.TrackingError`, past ``$HARNESS_TRACKING_DEADLINE_S``) stops
+the run unmarked: ending it would wait on the same server; it stays RUNNING with a free lock, and the same
+command resumes it from its last checkpoint.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from harness.locks import FileLock, LockBusy
 from harness.provenance import provenance
 from harness.registry import get_method
 from harness.suites import make_suite, suite_kind
-from harness.tracking import Tracker, git_sha
+from harness.tracking import Tracker, TrackingError, git_sha
 from harness.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json
 from metacard.core.device import configure_matmul, resolve_device, uses_tf32
@@ -278,6 +281,8 @@ def _train_batch(
             if got is None:
                 tracker.log_dict(json.loads(to_json(c)), "config.json")
         metrics = _train(cfgs, opts, trainer, trackers, paths, sum(int(st["env_steps"]) for st in states))
+    except TrackingError:
+        raise  # no tracker.end: the server is failing; the checkpoint predates the iteration that failed to log
     except KeyboardInterrupt:
         for tracker in started:
             tracker.end(tracker.run_id, "KILLED", "interrupted (SIGINT); rerun the same command to resume")
@@ -389,31 +394,38 @@ def _train(
         desc=f"{cfg.method} {cfg.env}" + ("" if k == 1 else seeds),
     )
     last: list[dict[str, float]] = [{} for _ in cfgs]
-    while trainer.iteration < sch.num_iterations:
-        wall0, cpu0 = time.perf_counter(), time.process_time()
-        logs = trainer.run_iteration(time.perf_counter)
-        spent = {"time/iteration_s": time.perf_counter() - wall0, "time/iteration_cpu_s": time.process_time() - cpu0}
-        for tracker, log, seen in zip(trackers, logs, last, strict=True):
-            log.metrics.update(spent)  # the batch's wall and process-CPU time: K batched seeds share them
-            tracker.log_metrics(log.metrics, log.env_steps)
-            seen.update(log.metrics)
-            if log.evals:
-                _log_latents(tracker, log)
-            if opts.on_iteration is not None:
-                opts.on_iteration(log)
-        iteration = logs[0].iteration
-        if iteration % sch.checkpoint_every == 0 or iteration == sch.num_iterations:
-            _save_all(cfgs, trackers, trainer, paths)
-        bar.update(sum(log.env_steps for log in logs) - bar.n)
-        ev = {
-            kk.split("/")[1]: v for kk, v in last[0].items() if kk.endswith("/success_rate") and kk.startswith("eval/")
-        }
-        bar.set_postfix(
-            it=f"{iteration}/{sch.num_iterations}",
-            **{f"{kk}_succ": f"{v:.2f}" for kk, v in ev.items()},
-            test_ret=f"{last[0].get('eval/test/return', float('nan')):.1f}",
-        )
-    bar.close()
+    try:
+        while trainer.iteration < sch.num_iterations:
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            logs = trainer.run_iteration(time.perf_counter)
+            spent = {
+                "time/iteration_s": time.perf_counter() - wall0,
+                "time/iteration_cpu_s": time.process_time() - cpu0,
+            }
+            for tracker, log, seen in zip(trackers, logs, last, strict=True):
+                log.metrics.update(spent)  # the batch's wall and process-CPU time: K batched seeds share them
+                tracker.log_metrics(log.metrics, log.env_steps)
+                seen.update(log.metrics)
+                if log.evals:
+                    _log_latents(tracker, log)
+                if opts.on_iteration is not None:
+                    opts.on_iteration(log)
+            iteration = logs[0].iteration
+            if iteration % sch.checkpoint_every == 0 or iteration == sch.num_iterations:
+                _save_all(cfgs, trackers, trainer, paths)
+            bar.update(sum(log.env_steps for log in logs) - bar.n)
+            ev = {
+                kk.split("/")[1]: v
+                for kk, v in last[0].items()
+                if kk.endswith("/success_rate") and kk.startswith("eval/")
+            }
+            bar.set_postfix(
+                it=f"{iteration}/{sch.num_iterations}",
+                **{f"{kk}_succ": f"{v:.2f}" for kk, v in ev.items()},
+                test_ret=f"{last[0].get('eval/test/return', float('nan')):.1f}",
+            )
+    finally:
+        bar.close()  # before a failure's one line (harness/cli.py), which then starts a line of its own
     return last
 
 

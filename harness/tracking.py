@@ -2,11 +2,15 @@
 
 Uses `MlflowClient` directly (no global active run), so parallel processes and Dask
 workers can log to one store. Metrics go in one ``log_batch`` per iteration.
+
+A tracking server's calls end within ``$HARNESS_TRACKING_DEADLINE_S`` (`apply_deadline` fits MLflow's HTTP
+retry variables to it); one that fails past its retries raises `TrackingError` naming the server and the call.
 """
 
 from __future__ import annotations
 
 import getpass
+import math
 import os
 import sys
 import tempfile
@@ -14,11 +18,14 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import requests
 from mlflow.entities import Metric, Param, RunTag
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from harness.locks import FileLock, LockBusy
@@ -30,6 +37,134 @@ MAX_PARAMS = 100  # and on params
 
 class TrackingError(RuntimeError):
     """The tracking store cannot be used (unreachable server, bad URI)."""
+
+
+DEADLINE_ENV = "HARNESS_TRACKING_DEADLINE_S"
+DEFAULT_DEADLINE_S = 60.0
+"""Longest one request to a tracking server may take, retries included, before the harness gives up on it.
+MLflow's own defaults (7 retries, 120 s timeout, back-off up to 120 s) wait minutes on a server that answers
+503, silently."""
+MIN_DEADLINE_S = 2.0
+"""One attempt with MLflow's smallest timeout (1 s, an int) to connect and 1 s for the answer."""
+BACKOFF_FACTOR_S = 1
+"""MLflow's ``MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR`` (an int)."""
+BACKOFF_JITTER_S = 1.0
+"""Spreads the retries of many workers hitting one server."""
+MIN_REQUEST_TIMEOUT_S = 5
+"""Retries are given up before the timeout of one attempt drops below this."""
+
+
+def tracking_deadline_s() -> float:
+    """``$HARNESS_TRACKING_DEADLINE_S``, else `DEFAULT_DEADLINE_S`."""
+    raw = os.environ.get(DEADLINE_ENV, "").strip()
+    if not raw:
+        return DEFAULT_DEADLINE_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= MIN_DEADLINE_S):
+        raise TrackingError(f"${DEADLINE_ENV} must be a number of seconds >= {MIN_DEADLINE_S:g}, got {raw!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class HttpRetries:
+    """MLflow's retry policy for one request to a tracking server (``mlflow.utils.rest_utils.http_request``)."""
+
+    max_retries: int
+    backoff_factor_s: int
+    backoff_jitter_s: float
+    timeout_s: int
+    """requests' timeout: to connect, and again for each read of the answer."""
+
+    def worst_case_s(self) -> float:
+        """Longest a request takes before MLflow gives up on a server that never answers: every attempt waits
+        ``timeout_s`` to connect and as long for the answer; urllib3 sleeps nothing before the first retry and
+        ``backoff_factor_s * 2**(i-1)`` plus up to ``backoff_jitter_s`` before retry i >= 2
+        (``urllib3.util.Retry.get_backoff_time``). Retry-After headers are not followed (`apply_deadline`)."""
+        sleeps_s = sum(
+            self.backoff_factor_s * 2 ** (i - 1) + self.backoff_jitter_s for i in range(2, self.max_retries + 1)
+        )
+        return (self.max_retries + 1) * 2 * self.timeout_s + sleeps_s
+
+    def env(self) -> dict[str, str]:
+        """As MLflow's environment variables."""
+        return {
+            "MLFLOW_HTTP_REQUEST_MAX_RETRIES": str(self.max_retries),
+            "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": str(self.backoff_factor_s),
+            "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": f"{self.backoff_jitter_s:g}",
+            "MLFLOW_HTTP_REQUEST_TIMEOUT": str(self.timeout_s),
+            # a Retry-After header is slept in full, however long (urllib3's Retry.sleep_for_retry)
+            "MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER": "false",
+        }
+
+
+def http_retries(deadline_s: float) -> HttpRetries:
+    """The most retries (3 at most) whose `HttpRetries.worst_case_s` fits ``deadline_s`` with a timeout of
+    `MIN_REQUEST_TIMEOUT_S` or more, the timeout as long as fits; else one attempt, half the deadline each wait.
+    60 s: 3 retries, 6 s timeout, 4 x 2 x 6 s + (2 + 1) s + (4 + 1) s = 56 s."""
+    for retries in (3, 2, 1):
+        knobs = HttpRetries(retries, BACKOFF_FACTOR_S, BACKOFF_JITTER_S, 0)
+        timeout_s = int((deadline_s - knobs.worst_case_s()) // (2 * (retries + 1)))
+        if timeout_s >= MIN_REQUEST_TIMEOUT_S:
+            return HttpRetries(retries, BACKOFF_FACTOR_S, BACKOFF_JITTER_S, timeout_s)
+    return HttpRetries(0, BACKOFF_FACTOR_S, BACKOFF_JITTER_S, max(1, int(deadline_s // 2)))
+
+
+def is_server(uri: str) -> bool:
+    """An MLflow tracking server's URI (http, https), not a database or a folder."""
+    return uri.lower().startswith(("http://", "https://"))
+
+
+def apply_deadline(uri: str) -> None:
+    """For a tracking server: MLflow's HTTP retry variables that are not set already, fitted to
+    `tracking_deadline_s`. Set in ``os.environ``: MLflow reads them at every request, and worker
+    processes started from here inherit them. A variable the user set stays (and may break the deadline)."""
+    if not is_server(uri):
+        return
+    for name, value in http_retries(tracking_deadline_s()).env().items():
+        os.environ.setdefault(name, value)
+
+
+_T = TypeVar("_T")
+RETRIED_STATUS = frozenset({408, 429})
+
+
+def _server_failed(e: BaseException) -> bool:
+    """The server, or the way to it, failed (no answer, 5xx, 408, 429), rather than refused a request (4xx)."""
+    if isinstance(e, MlflowException):  # MLflow wraps a transport failure as INTERNAL_ERROR (500)
+        status = e.get_http_status_code()
+    elif isinstance(e, requests.HTTPError) and e.response is not None:  # artifact uploads
+        status = e.response.status_code
+    else:
+        return isinstance(e, (requests.RequestException, OSError))
+    return status >= 500 or status in RETRIED_STATUS
+
+
+def call_store(uri: str, fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
+    """``fn(*args, **kwargs)``, a call to the store at ``uri``. A tracking server that fails it after MLflow's
+    retries (bounded by `apply_deadline`) raises `TrackingError` naming the server and ``fn``."""
+    start = time.monotonic()
+    try:
+        return fn(*args, **kwargs)
+    except Exception as e:
+        if not (is_server(uri) and _server_failed(e)):
+            raise
+        raise TrackingError(
+            f"tracking server {uri} failed on {getattr(fn, '__name__', 'a call')} after"
+            f" {time.monotonic() - start:.1f} s: {_failure(e)}; rerun the same command once it answers:"
+            " the run resumes from its last checkpoint"
+        ) from e
+
+
+def _failure(e: BaseException) -> str:
+    """The gist of MLflow's message: urllib3's cause of giving up (``ResponseError('too many 503 error
+    responses')``, a refused connection) rather than the URL it repeats three times, else its first line."""
+    text = str(e).strip()
+    first = text.splitlines()[0] if text else type(e).__name__
+    _, sep, cause = first.partition("(Caused by ")
+    return (cause.removesuffix(")") if sep else first)[:500]
 
 
 def default_tracking_uri() -> str:
@@ -179,6 +314,7 @@ def open_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str]:
     followed by a get (create-or-get with retry).
     """
     check_reachable(uri)
+    apply_deadline(uri)
     if not uri.startswith("sqlite:///"):
         client = MlflowClient(tracking_uri=uri)
         return client, _create_or_get(client, uri, experiment)
@@ -197,19 +333,26 @@ def open_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str]:
 
 def metric_history(uri: str, run_id: str, key: str) -> list[tuple[int, float]]:
     """A finished run's (step, value) of metric ``key`` in step order (empty where it was never logged)."""
-    history = MlflowClient(tracking_uri=uri).get_metric_history(run_id, key)
+    apply_deadline(uri)
+    history = call_store(uri, MlflowClient(tracking_uri=uri).get_metric_history, run_id, key)
     return sorted((m.step, m.value) for m in history)
 
 
 def _create_or_get(client: MlflowClient, uri: str, experiment: str, attempts: int = 5) -> str:
     for attempt in range(attempts):
-        exp = client.get_experiment_by_name(experiment)
+        exp = call_store(uri, client.get_experiment_by_name, experiment)
         if exp is not None:
             return exp.experiment_id
         try:
-            return client.create_experiment(
-                experiment, artifact_location=_artifact_location(uri, experiment), tags=EXPERIMENT_TAGS
+            return call_store(
+                uri,
+                client.create_experiment,
+                experiment,
+                artifact_location=_artifact_location(uri, experiment),
+                tags=EXPERIMENT_TAGS,
             )
+        except TrackingError:
+            raise  # the server failed: another try would wait another deadline
         except Exception:  # noqa: BLE001 - a concurrent creator won (MLflow's error type depends on the store)
             if attempt == attempts - 1:
                 raise
@@ -246,17 +389,21 @@ def open_report_experiment(uri: str, experiment: str) -> tuple[MlflowClient, str
     client, benchmark_id = open_experiment(uri, experiment)
     name = report_experiment_name(experiment)
     report_id = _create_or_get(client, uri, name)
-    benchmark = client.get_experiment(benchmark_id)
-    client.set_experiment_tag(benchmark_id, REPORT_EXPERIMENT_TAG, name)
+    benchmark = call_store(uri, client.get_experiment, benchmark_id)
+    call_store(uri, client.set_experiment_tag, benchmark_id, REPORT_EXPERIMENT_TAG, name)
     if not benchmark.tags.get(DESCRIPTION_TAG):  # a user's description stays
-        client.set_experiment_tag(
+        call_store(
+            uri,
+            client.set_experiment_tag,
             benchmark_id,
             DESCRIPTION_TAG,
             f"Runs of `harness study` (tag kind=run). The tables and figures rendered from them are the "
             f"report runs of experiment `{name}`.",
         )
-    client.set_experiment_tag(report_id, BENCHMARK_EXPERIMENT_TAG, experiment)
-    client.set_experiment_tag(
+    call_store(uri, client.set_experiment_tag, report_id, BENCHMARK_EXPERIMENT_TAG, experiment)
+    call_store(
+        uri,
+        client.set_experiment_tag,
         report_id,
         DESCRIPTION_TAG,
         f"Report runs (tag kind=report) of experiment `{experiment}`: the tables and figures of a study, "
@@ -283,7 +430,8 @@ def system_metrics_enabled() -> bool:
 
 
 class Tracker:
-    """The MLflow side of one run."""
+    """The MLflow side of one run. Every store call goes through `call_store`: a tracking server that fails
+    one raises `TrackingError` within the deadline (`apply_deadline`)."""
 
     def __init__(self, uri: str, experiment: str) -> None:
         self.uri = uri
@@ -292,6 +440,9 @@ class Tracker:
         self.run_id: str | None = None
         self._logged_until = -1
         self._monitor: Any = None
+
+    def _call(self, fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
+        return call_store(self.uri, fn, *args, **kwargs)
 
     def _start_system_metrics(self, resumed: bool) -> None:
         """MLflow's `SystemMetricsMonitor` for this run (its thread stops when the run ends or
@@ -325,7 +476,8 @@ class Tracker:
     def find_runs(self, config_hash: str, status: str, max_results: int = 100) -> list[Any]:
         """Runs of this experiment with this config hash and status, oldest first."""
         return list(
-            self.client.search_runs(
+            self._call(
+                self.client.search_runs,
                 [self.experiment_id],
                 f"tags.config_hash = '{config_hash}' and attributes.status = '{status}'",
                 max_results=max_results,
@@ -334,24 +486,24 @@ class Tracker:
         )
 
     def start(self, name: str, tags: Mapping[str, str], params: Mapping[str, str]) -> str:
-        self.run_id = create_run(self.client, self.experiment_id, name, tags)
+        self.run_id = self._call(create_run, self.client, self.experiment_id, name, tags)
         items = [Param(k, v[:6000]) for k, v in sorted(params.items())]
         for i in range(0, len(items), MAX_PARAMS):
-            self.client.log_batch(self.run_id, params=items[i : i + MAX_PARAMS])
+            self._call(self.client.log_batch, self.run_id, params=items[i : i + MAX_PARAMS])
         self._start_system_metrics(resumed=False)
         return self.run_id
 
     def resume(self, run_id: str) -> None:
         """Reattach to ``run_id``; metrics at steps already logged are skipped (they would be duplicates)."""
-        run = self.client.get_run(run_id)
+        run = self._call(self.client.get_run, run_id)
         self.run_id = run_id
-        self.client.update_run(run_id, status="RUNNING")
+        self._call(self.client.update_run, run_id, status="RUNNING")
         if END_REASON_TAG in run.data.tags:  # it runs again: keep why it stopped, under another name
-            self.client.set_tag(run_id, INTERRUPTED_TAG, run.data.tags[END_REASON_TAG])
-            self.client.delete_tag(run_id, END_REASON_TAG)
+            self._call(self.client.set_tag, run_id, INTERRUPTED_TAG, run.data.tags[END_REASON_TAG])
+            self._call(self.client.delete_tag, run_id, END_REASON_TAG)
         # system/* metrics count their own steps (0, 1, ...), not env steps
         keys = [key for key in run.data.metrics if not key.startswith(SYSTEM_PREFIX)]
-        steps = [m.step for key in keys for m in self.client.get_metric_history(run_id, key)]
+        steps = [m.step for key in keys for m in self._call(self.client.get_metric_history, run_id, key)]
         self._logged_until = max(steps, default=-1)
         self._start_system_metrics(resumed=True)
 
@@ -361,33 +513,35 @@ class Tracker:
         now = int(time.time() * 1000)
         items = [Metric(k, float(v), now, step) for k, v in sorted(metrics.items())]
         for i in range(0, len(items), MAX_BATCH):
-            self.client.log_batch(self.run_id, metrics=items[i : i + MAX_BATCH])
+            self._call(self.client.log_batch, self.run_id, metrics=items[i : i + MAX_BATCH])
         self._logged_until = step
 
     def set_tags(self, tags: Mapping[str, str]) -> None:
-        self.client.log_batch(self.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
+        self._call(self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()])
 
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
-        self.client.log_artifact(self.run_id, str(path), artifact_path)
+        self._call(self.client.log_artifact, self.run_id, str(path), artifact_path)
 
     def log_dict(self, data: Any, name: str) -> None:
-        self.client.log_dict(self.run_id, data, name)
+        self._call(self.client.log_dict, self.run_id, data, name)
 
     def finish(self, status: str = "FINISHED") -> None:
         self._stop_system_metrics()
-        self.client.set_terminated(self.run_id, status=status)
+        self._call(self.client.set_terminated, self.run_id, status=status)
 
     def end(self, run_id: str, status: str, reason: str) -> None:
         """End ``run_id`` as ``status`` (KILLED, FAILED) with the reason in tag `END_REASON_TAG`."""
         if run_id == self.run_id:
             self._stop_system_metrics()
-        self.client.set_tag(run_id, END_REASON_TAG, reason[:5000])
-        self.client.set_terminated(run_id, status=status)
+        self._call(self.client.set_tag, run_id, END_REASON_TAG, reason[:5000])
+        self._call(self.client.set_terminated, run_id, status=status)
 
     def run_info(self, run_id: str) -> tuple[str, str] | None:
         """(status, experiment id) of ``run_id``; None if this store has no such (live) run."""
         try:
-            run = self.client.get_run(run_id)
+            run = self._call(self.client.get_run, run_id)
+        except TrackingError:
+            raise  # a failing server is no answer: taken for a deleted run, it would start the run over
         except Exception:  # noqa: BLE001 - MLflow raises its own exception types per store
             return None
         if run.info.lifecycle_stage != "active":

@@ -102,7 +102,7 @@ def test_readme_reports_command_works_on_a_store_built_by_following_the_readme(
     }  # tune's default method
 
     readme = (REPO / "README.md").read_text(encoding="utf-8")
-    command = next(line for line in readme.splitlines() if line.startswith("python -m reports table"))
+    command = next(line for line in readme.splitlines() if line.startswith("python -m reports table --tracking-uri"))
     argv = command.split("#")[0].split()[3:]  # after "python -m reports"
     done = subprocess.run(
         [sys.executable, "-m", "reports", *argv], cwd=tmp_path, capture_output=True, text=True, check=False,

@@ -27,3 +27,12 @@ def test_page_check_fails_on_one_edited_number(tmp_path: Path, monkeypatch, caps
     page.write_text(text.replace("-20.04 ± 0.15", "-20.03 ± 0.15", 1), encoding="utf-8")
     assert main(["page", "--results", "results", "--out", str(page), "--check"]) == 1
     assert "differs from results/" in capsys.readouterr().out
+
+
+def test_the_readmes_dataset_command_renders_the_published_table(tmp_path: Path, monkeypatch) -> None:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    command = next(line for line in readme.splitlines() if line.startswith("python -m reports table --results"))
+    argv = command.split("#")[0].split()[3:]
+    monkeypatch.chdir(ROOT)
+    assert main([*argv, "--out", str(tmp_path), "--reps", "100"]) == 0
+    assert "SAC (memoryless)" in (tmp_path / "table1.md").read_text(encoding="utf-8")

@@ -318,6 +318,9 @@ def main(argv: list[str] | None = None) -> int:
         again = "continue the study" if args.command == "tune" else "resume from the last checkpoint"
         print(f"harness: interrupted; rerun the same command to {again}", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `harness list | head`: the reader left; say nothing more on the closed pipe
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as e:  # noqa: BLE001 - the CLI turns every expected failure into one line
         from mlflow.exceptions import MlflowException
 

@@ -48,3 +48,15 @@ def test_a_misspelt_name_gets_the_closest_valid_one() -> None:
     assert unknown("variant", "no-lcrd", METHOD_VARIANTS["metacard"], " for metacard").startswith(
         "unknown variant 'no-lcrd' for metacard (did you mean no-lcard?)"
     )
+
+
+def test_a_closed_pipe_ends_the_listing_quietly() -> None:
+    # `harness list | head -1`, made deterministic: stdout is a pipe whose reader has already left
+    code = (
+        "import os, sys\n"
+        "r, w = os.pipe(); os.close(r); sys.stdout = os.fdopen(w, 'w', buffering=1)\n"
+        "from harness.cli import main\n"
+        "sys.stderr.write(f'CODE {main([\"list\"])}\\n')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=False)
+    assert "Traceback" not in done.stderr and done.stderr.splitlines()[-1] == "CODE 0"

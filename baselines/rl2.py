@@ -261,7 +261,9 @@ class RL2Agent:
         return stats
 
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
-        raise TypeError("RL² learns from whole trials: use learn(TrialBatch, ...) (harness.onpolicy.OnPolicyTrainer)")
+        raise TypeError(
+            "RL² learns from whole trials: use learn(TrialBatch, ...) (harness.training.onpolicy.OnPolicyTrainer)"
+        )
 
     # ---- checkpointing ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -677,7 +677,7 @@ class VariBADAgent:
 
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
         raise TypeError(
-            "variBAD learns from whole trials: use learn(TrialBatch, ...) (harness.onpolicy.OnPolicyTrainer)"
+            "variBAD learns from whole trials: use learn(TrialBatch, ...) (harness.training.onpolicy.OnPolicyTrainer)"
         )
 
     # ---- checkpointing ------------------------------------------------------------------------

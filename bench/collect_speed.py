@@ -1,4 +1,4 @@
-"""Collector throughput against raw env stepping: env steps/s of `harness.collect.rollout` with a real
+"""Collector throughput against raw env stepping: env steps/s of `harness.training.collect.rollout` with a real
 agent of the budget on ``--device``, and of the same env slots stepped with random actions alone.
 
     python bench/collect_speed.py                         # door-close, half-cheetah-dir, point-robot; CPU
@@ -25,16 +25,16 @@ import numpy as np
 import torch
 
 try:
-    from harness.collect import rollout
+    from harness.training.collect import rollout
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from harness.collect import rollout
+    from harness.training.collect import rollout
 from env_speed import vec_steps  # bench/ is on sys.path when this file runs as a script
 
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.vec_env import VecMetaEnv
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.device import resolve_device
 from metacard.core.seeding import seed_torch_init, torch_stream
 

@@ -24,7 +24,7 @@ try:
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from harness.suites import ALL_ENVS, make_suite
-from harness.vec_env import VecMetaEnv
+from harness.training.vec_env import VecMetaEnv
 
 DEFAULT_ENVS = (
     "point-robot",
@@ -77,7 +77,7 @@ def measure(name: str, steps: int, seed: int) -> dict[str, float]:
 
 def vec_steps(vec: VecMetaEnv, slots: int, steps_per_slot: int, seed: int = 0) -> tuple[int, float, float]:
     """Raw stepping of slots 0..slots-1 of ``vec`` together, random actions, a reset wherever an episode
-    ends (as `harness.collect.rollout` steps them, without the policy and the bookkeeping).
+    ends (as `harness.training.collect.rollout` steps them, without the policy and the bookkeeping).
 
     Returns (env steps, wall seconds, process-CPU seconds); env steps count one per slot per step.
     """

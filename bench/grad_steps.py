@@ -43,11 +43,11 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 try:
-    from harness.config import resolve
+    from harness.config.run_config import resolve
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from harness.config import resolve
-from harness.registry import get_method
+    from harness.config.run_config import resolve
+from harness.config.registry import get_method
 from harness.suites import make_suite
 from metacard.core.device import autocast, configure_matmul, resolve_device
 from metacard.core.protocols import TrialBatch

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from grad_steps import random_batch  # bench/ is on sys.path when this file runs as a script
 
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from metacard.core.types import TrainBatch
 
 

@@ -477,7 +477,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "replay-context-from-another-task",
-        "harness/offpolicy.py",
+        "harness/training/offpolicy.py",
         "context = s.enc_buffer.sample(task_ids, spec.context_size, g)",
         "context = s.enc_buffer.sample(task_ids.roll(1), spec.context_size, g)",
         "the training context of task t drawn from another task's encoder buffer",
@@ -485,7 +485,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "rl-batch-from-encoder-buffer",
-        "harness/offpolicy.py",
+        "harness/training/offpolicy.py",
         "rl = s.rl_buffer.sample(task_ids, spec.batch_size, g)",
         "rl = s.enc_buffer.sample(task_ids, spec.batch_size, g)",
         "the RL batch drawn from the encoder buffer (recent data only)",
@@ -493,7 +493,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "encoder-buffer-not-cleared",
-        "harness/offpolicy.py",
+        "harness/training/offpolicy.py",
         "s.enc_buffer.clear(int(t))",
         "pass",
         "a sampled task's encoder buffer keeps its stale context",
@@ -501,7 +501,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "extra-rl-phase-to-encoder",
-        "harness/offpolicy.py",
+        "harness/training/offpolicy.py",
         "sch.num_extra_rl_steps_posterior, posterior=True, to_encoder=False",
         "sch.num_extra_rl_steps_posterior, posterior=True, to_encoder=True",
         "the extra-RL phase's data enters the encoder buffer",
@@ -509,7 +509,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "collection-context-from-another-task",
-        "harness/offpolicy.py",
+        "harness/training/offpolicy.py",
         "s.enc_buffer.sample(task_ids[k][mine],",
         "s.enc_buffer.sample(task_ids[k][::-1][mine],",
         "a posterior phase conditions a slot on another slot's task",
@@ -517,7 +517,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "time-out-stored-as-terminal",
-        "harness/collect.py",
+        "harness/training/collect.py",
         "nxt, rew, term = out.next_obs[:e], out.rew[:e], out.terminated[:e]",
         "nxt, rew, term = out.next_obs[:e], out.rew[:e], out.terminated[:e] | out.truncated[:e]",
         "the terminal mask set on time-outs: no bootstrap at the horizon",
@@ -525,7 +525,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "observe-next-state-as-state",
-        "harness/collect.py",
+        "harness/training/collect.py",
         "agent.observe(obs, act, rew, nxt, active)",
         "agent.observe(nxt, act, rew, nxt, active)",
         "the agent's online context records (s', a, r, s')",
@@ -533,7 +533,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "horizon-is-terminal",
-        "harness/vec_env.py",
+        "harness/training/vec_env.py",
         "out.terminated[slot] = r.terminated",
         "out.terminated[slot] = r.terminated or self.t[slot] >= self.horizon",
         "the harness's horizon reported as a terminal state",
@@ -541,7 +541,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "exploration-episodes-scored",
-        "harness/protocol.py",
+        "harness/training/protocol.py",
         "scored = slice(protocol.num_exploration_episodes, None)",
         "scored = slice(0, None)",
         "the exploration episodes counted in the meta-test score",
@@ -549,7 +549,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "latent-after-scored-episode",
-        "harness/protocol.py",
+        "harness/training/protocol.py",
         "adapted = slots[done == protocol.num_exploration_episodes]",
         "adapted = slots[done >= protocol.num_exploration_episodes]",
         "the reported posterior also updated with the scored episodes' data",
@@ -557,7 +557,7 @@ DATA_AND_PROTOCOL = (
     ),
     M(
         "meta-test-stochastic",
-        "harness/protocol.py",
+        "harness/training/protocol.py",
         "deterministic=protocol.deterministic,",
         "deterministic=False,",
         "meta-test acts with sampled actions whatever the protocol says",

@@ -19,15 +19,15 @@ from pathlib import Path
 import torch
 
 try:
-    from harness.config import resolve
+    from harness.config.run_config import resolve
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from harness.config import resolve
+    from harness.config.run_config import resolve
 from env_speed import vec_steps  # bench/ is on sys.path when this file runs as a script
 
-from harness.registry import get_method
+from harness.config.registry import get_method
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.trainer import make_trainer
 from metacard.core.seeding import seed_torch_init, torch_stream
 
 

@@ -37,13 +37,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from grad_steps import DimsCache, Timer, random_transitions  # noqa: E402 - bench/ is not a package
 
 try:
-    from harness.config import resolve
+    from harness.config.run_config import resolve
 except ModuleNotFoundError:  # run from a checkout without an installed package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from harness.config import resolve
-from harness.registry import get_method
+    from harness.config.run_config import resolve
+from harness.config.registry import get_method
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.trainer import make_trainer
 from metacard.core.device import autocast, configure_matmul, resolve_device
 from metacard.core.protocols import TrialBatch
 from metacard.core.seeding import torch_stream

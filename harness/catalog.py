@@ -22,7 +22,7 @@ METHOD_VARIANTS: dict[str, tuple[str, ...]] = {
     "sac": ("default",),
     "oracle": ("default",),
 }
-"""Method -> its variants, in the registry's order (`harness.registry.METHOD_MODULES`)."""
+"""Method -> its variants, in the registry's order (`harness.config.registry.METHOD_MODULES`)."""
 
 
 def unknown(kind: str, name: str, valid: Iterable[str], where: str = "") -> str:

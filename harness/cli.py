@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from harness.catalog import BUDGETS, METHOD_VARIANTS
-from harness.diagnostics import collapse_hint, verdict
+from harness.training.diagnostics import collapse_hint, verdict
 
-STUDIES = ("paper_table", "ablation", "tsne")  # harness.study.STUDY_NAMES, without its imports at parse time
+STUDIES = ("paper_table", "ablation", "tsne")  # harness.studies.study.STUDY_NAMES, without its imports at parse time
 
 
 def _parse_set(items: list[str]) -> dict[str, Any]:
@@ -72,7 +72,7 @@ class _Version(argparse.Action):
 def version_line() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
-    from harness.provenance import git_sha
+    from harness.store.provenance import git_sha
 
     try:
         installed = version(PACKAGE)
@@ -213,7 +213,7 @@ def _parser() -> argparse.ArgumentParser:
         "envs",
         help="list the envs by suite; --inference: how much of each task the first observation reveals",
         description="List the envs by suite. With --inference, measure on each ML1 and MuJoCo env how much of"
-        " its task parameter the first observation reveals (harness.inference, docs/environments.md).",
+        " its task parameter the first observation reveals (harness.suites.inference, docs/environments.md).",
         epilog="examples:\n  harness envs\n  harness envs --inference",
         formatter_class=_Formatter,
     )
@@ -307,7 +307,7 @@ def _add_tune_parser(sub: Any, texts: dict[str, str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from harness.provenance import SOURCE_ENV
+    from harness.store.provenance import SOURCE_ENV
 
     # MLflow's Source of every run this command creates, in this process and its workers
     before = os.environ.get(SOURCE_ENV)
@@ -324,9 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the CLI turns every expected failure into one line
         from mlflow.exceptions import MlflowException
 
-        from harness.checkpoint import CheckpointError
         from harness.run import RunBusyError
-        from harness.tracking import TrackingError
+        from harness.store.checkpoint import CheckpointError
+        from harness.store.tracking import TrackingError
 
         if isinstance(e, (ValueError, TrackingError, CheckpointError, RunBusyError)):
             print(f"harness: error: {e}", file=sys.stderr)
@@ -360,7 +360,7 @@ def _add_reproduce_parser(sub: Any) -> None:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from harness.reproduce import DIFFERENT, IDENTICAL, compare, config_of, host_differences, report, rerun_evaluations
-    from reports.results import read_record
+    from harness.studies.report import read_record
 
     record = read_record(args.file)
     available = len(record["evaluations"]["env_steps"])
@@ -387,7 +387,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(_list())
         return 0
     if args.command == "envs":
-        from harness.inference import inference_table, measure_all
+        from harness.suites.inference import inference_table, measure_all
 
         if args.inference:
             print(inference_table(measure_all()))
@@ -395,7 +395,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             names = _list()  # its envs section, without the methods and budgets
             print(names[names.index("envs:") : names.index("\nbudgets:")])
         return 0
-    from harness.tracking import check_uri, default_tracking_uri
+    from harness.store.tracking import check_uri, default_tracking_uri
 
     # a malformed store URI is one line before anything is resolved, built or opened
     uri = args.tracking_uri or default_tracking_uri()
@@ -404,12 +404,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         return _tune(args)
     if args.command == "study":
         return _study(args)
-    from harness.config import resolve
+    from harness.config.run_config import resolve
     from harness.run import RunOptions, run_seeds
 
     overrides: dict[str, Any] = {}
     if args.preset:
-        from harness.presets import load_preset
+        from harness.config.presets import load_preset
 
         overrides = load_preset(args.preset, args.presets_dir, method=args.method)
     overrides.update(_parse_set(args.set))
@@ -437,7 +437,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(f"  {k} = {v:.4f}")
         hints = [verdict(out.metrics)]
         if "eval/test/success_rate" in out.metrics:
-            from harness.tracking import metric_history
+            from harness.store.tracking import metric_history
 
             hints.append(collapse_hint(metric_history(opts.tracking_uri, out.run_id, "eval/test/success_rate")))
         for hint in filter(None, hints):
@@ -489,7 +489,7 @@ def _dry_run(cfg: Any) -> str:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from harness.tune import StudyOptions, TuneSpec, parse_space, tune
+    from harness.studies.tune import StudyOptions, TuneSpec, parse_space, tune
 
     spec = TuneSpec(
         args.method,
@@ -591,8 +591,8 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from harness.executors import ExecutorError
-    from harness.study import StudyOptions, format_summary, run_study
+    from harness.studies.executors import ExecutorError
+    from harness.studies.study import StudyOptions, format_summary, run_study
 
     opts = StudyOptions(
         budget=args.budget,

@@ -16,8 +16,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from harness.config import RunConfig, resolve
-from harness.provenance import provenance
+from harness.config.run_config import RunConfig, resolve
+from harness.store.provenance import provenance
 from metacard.core.config import flatten
 
 TOLERANCE = 1e-6

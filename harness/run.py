@@ -8,7 +8,7 @@ Safety: a lock per run folder admits one writer; the first checkpoint is written
 iteration 0, before any training; a checkpoint is resumed only if its config hash, format and
 experiment match, and a RUNNING run whose lock is free (its process died) is marked KILLED,
 then resumed. Runs the harness ends early carry the reason in tag ``harness.end_reason``. A tracking
-server that fails mid-run (`harness.tracking.TrackingError`, past ``$HARNESS_TRACKING_DEADLINE_S``) stops
+server that fails mid-run (`harness.store.tracking.TrackingError`, past ``$HARNESS_TRACKING_DEADLINE_S``) stops
 the run unmarked: ending it would wait on the same server; it stays RUNNING with a free lock, and the same
 command resumes it from its last checkpoint.
 """
@@ -30,15 +30,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from harness import checkpoint
-from harness.checkpoint import CheckpointError
-from harness.config import RunConfig
-from harness.locks import FileLock, LockBusy
-from harness.provenance import provenance
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import RunConfig
+from harness.store import checkpoint
+from harness.store.checkpoint import CheckpointError
+from harness.store.locks import FileLock, LockBusy
+from harness.store.provenance import provenance
+from harness.store.tracking import Tracker, TrackingError, git_sha
 from harness.suites import make_suite, suite_kind
-from harness.tracking import Tracker, TrackingError, git_sha
-from harness.trainer import IterationLog, Trainer, make_trainer
+from harness.training.trainer import IterationLog, Trainer, make_trainer
 from metacard.core.config import json_hash, to_json
 from metacard.core.device import configure_matmul, resolve_device, uses_tf32
 
@@ -125,7 +125,7 @@ def run_folder(cfg: RunConfig, opts: RunOptions) -> Path:
 def run(cfg: RunConfig, opts: RunOptions) -> RunOutcome:
     """Train ``cfg`` to the end, resuming its checkpoint if there is one; reuse an identical FINISHED run.
 
-    One writer per run: the run's lock (`harness.locks.FileLock` beside the checkpoint)
+    One writer per run: the run's lock (`harness.store.locks.FileLock` beside the checkpoint)
     is held for the whole run; a second identical command raises `RunBusyError` without touching
     anything, unless ``opts.wait_for_lock``.
     """

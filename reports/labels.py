@@ -69,7 +69,7 @@ GOAL_REVEALED_ENVS: frozenset[str] = frozenset(
     {"door-unlock", "faucet-close", "door-close", "button-press", "door-lock", "handle-press"}
 )
 """ML1 tasks whose goal is a fixed offset of an object the observation shows (``harness envs --inference``, a copy
-of `harness.inference`'s measured set): a memoryless policy can solve them, so their cells measure control."""
+of `harness.suites.inference`'s measured set): a memoryless policy can solve them, so their cells measure control."""
 REVEALED_MARK = "†"
 
 TABLE_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (

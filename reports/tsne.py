@@ -70,7 +70,7 @@ class Latents:
 
 
 REFERENCES = {"z_untrained": "untrained encoder", "context_features": "raw context features"}
-"""What the learned z's separation is read against, as `harness.study.embed_latents` logs them:
+"""What the learned z's separation is read against, as `harness.studies.study.embed_latents` logs them:
 the iteration-0 agent's posterior means through the same protocol, and the mean transition
 (obs, act, rew, next obs) of the context each z was inferred from."""
 

@@ -15,11 +15,11 @@ from typing import Any
 
 import torch
 
-from harness.config import resolve
-from harness.protocol import evaluate_seeds
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.protocol import evaluate_seeds
+from harness.training.trainer import make_trainer
 from metacard.core.seeding import numpy_stream, torch_stream
 
 TOY_LEARNING = {
@@ -27,7 +27,7 @@ TOY_LEARNING = {
     "schedule.num_train_steps_per_itr": 250,
     "schedule.eval_every": 1000,
 }
-"""The toys' small budget (its sizes: harness.budgets.TOY_SMALL_SIZES) shortened to fit a learning test in
+"""The toys' small budget (its sizes: harness.config.budgets.TOY_SMALL_SIZES) shortened to fit a learning test in
 a few CPU minutes (SAC-family methods)."""
 
 

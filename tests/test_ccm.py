@@ -18,8 +18,8 @@ from baselines.ccm import (
     information_gain,
     own_task_cross_entropy,
 )
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from metacard.core.device import autocast
 from metacard.core.encoders import context_features
 from metacard.core.seeding import seed_torch_init

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from harness import checkpoint
-from harness.checkpoint import CheckpointError, Meta
+from harness.store import checkpoint
+from harness.store.checkpoint import CheckpointError, Meta
 
 
 def _state(scale: float) -> dict:

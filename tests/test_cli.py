@@ -46,7 +46,7 @@ def test_unreachable_tracking_server(capsys, tmp_path: Path) -> None:
 
 
 def test_corrupt_checkpoint_is_refused_unless_its_run_finished(capsys, mlflow_uri: str, tmp_path: Path) -> None:
-    from harness.config import resolve
+    from harness.config.run_config import resolve
 
     argv = [*BASE, "--tracking-uri", mlflow_uri, "--checkpoint-dir", str(tmp_path / "ck")]
     assert main([*argv, "--set", "schedule.num_iterations=1"]) == 0

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 from harness import cli
-from harness.budgets import BUDGETS
-from harness.config import resolve
-from harness.registry import get_method, method_names
+from harness.config.budgets import BUDGETS
+from harness.config.registry import get_method, method_names
+from harness.config.run_config import resolve
 from harness.suites import ALL_ENVS
 from metacard.core.config import json_hash, to_json
 

@@ -12,7 +12,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.tracking import SOURCE_ENV, SYSTEM_METRICS_TAG, Tracker
+from harness.store.tracking import SOURCE_ENV, SYSTEM_METRICS_TAG, Tracker
 
 RUN = ["run", "--method", "pearl", "--env", "point-robot", "--set", "schedule.num_iterations=2"]
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from harness import budgets
 from harness.catalog import BUDGETS, METHOD_VARIANTS
-from harness.registry import get_method, method_names
+from harness.config import budgets
+from harness.config.registry import get_method, method_names
 
 ROOT = Path(__file__).parents[1]
 HEAVY = ("torch", "mlflow", "metaworld", "mujoco", "gymnasium", "pandas")

@@ -10,7 +10,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.protocol import context_features
+from harness.training.protocol import context_features
 from reports.tsne import Latents, reference_table
 
 
@@ -40,7 +40,7 @@ def test_tsne_study_reports_its_progress_and_the_reference_scores(
 
 
 def test_context_features_average_the_exploration_episodes_and_reference_table_scores_them() -> None:
-    from harness.collect import Episode
+    from harness.training.collect import Episode
 
     transitions = {
         "obs": np.array([[0.0], [2.0], [10.0]]),

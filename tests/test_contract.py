@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from harness.config import resolve
-from harness.registry import get_method, method_names
+from harness.config.registry import get_method, method_names
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.trainer import make_trainer
 from metacard.core.protocols import MetaAgent
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mlflow import MlflowClient
 
-from harness.config import resolve
+from harness.config.run_config import resolve
 from harness.run import RunOptions, run
 from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, SuiteOptions, make_suite, suite_kind
 

@@ -17,10 +17,10 @@ import pytest
 import torch
 
 from harness.cli import main
-from harness.config import resolve
-from harness.registry import get_method, method_names
+from harness.config.registry import get_method, method_names
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.trainer import make_trainer
 from metacard.core.device import add_stats, autocast, fetch_means, resolve_device, restore_generator
 from metacard.core.seeding import seed_torch_init, torch_stream
 from tests.device_checks import default_device_meta, host_reads
@@ -198,7 +198,7 @@ def test_a_run_records_its_device_and_resumes_on_another_device_name(mlflow_uri:
 
 
 def test_a_bf16_tuning_study_resolves_bf16_runs_under_its_own_name_and_signature() -> None:
-    from harness.tuning.space import TuneSpec
+    from harness.studies.tuning.space import TuneSpec
 
     fp32, bf16 = TuneSpec("metacard", ("point-robot",)), TuneSpec("metacard", ("point-robot",), precision="bf16")
     assert (

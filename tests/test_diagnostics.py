@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from harness.collect import rollout
-from harness.config import resolve
-from harness.diagnostics import (
+from harness.config.run_config import resolve
+from harness.store.tracking import metric_history, open_experiment
+from harness.suites import make_suite
+from harness.training.collect import rollout
+from harness.training.diagnostics import (
     ReplayReturn,
     collapse_hint,
     log_pi_above_uniform,
@@ -19,10 +21,8 @@ from harness.diagnostics import (
     returns_to_go,
     verdict,
 )
-from harness.protocol import eval_metrics, evaluate
-from harness.suites import make_suite
-from harness.tracking import metric_history, open_experiment
-from harness.vec_env import VecMetaEnv
+from harness.training.protocol import eval_metrics, evaluate
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import Belief
 
 
@@ -134,8 +134,8 @@ def test_ml1_eval_reports_metaworld_progress_per_scored_episode() -> None:
 
 
 def test_offpolicy_iteration_logs_the_diagnostics() -> None:
-    from harness.registry import get_method
-    from harness.trainer import make_trainer
+    from harness.config.registry import get_method
+    from harness.training.trainer import make_trainer
     from metacard.core.seeding import torch_stream
 
     cfg = resolve("pearl", "point-robot", budget="smoke")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.executors import LocalExecutor, absolute_tracking_uri, make_executor
-from harness.grid import expand
+from harness.studies.executors import LocalExecutor, absolute_tracking_uri, make_executor
+from harness.studies.grid import expand
 
 
 def test_expand_orders_methods_then_envs_then_seeds_then_variants() -> None:

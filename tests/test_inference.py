@@ -1,4 +1,4 @@
-"""What the first observation reveals of each task (`harness.inference`): six of the paper's eight ML1 tasks
+"""What the first observation reveals of each task (`harness.suites.inference`): six of the paper's eight ML1 tasks
 place the goal at a fixed offset of the observed object, plate-slide(-back) and the controls hide it, and the
 MuJoCo task parameters are never observed; docs/environments.md prints the measured table.
 """
@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from harness.cli import main
-from harness.inference import (
+from harness.suites import ML1_TASKS, MUJOCO_ENVS
+from harness.suites.inference import (
     GOAL_REVEALED_ENVS,
     REVEALED_STD_M,
     InferenceRow,
@@ -18,7 +19,6 @@ from harness.inference import (
     measure,
     measure_all,
 )
-from harness.suites import ML1_TASKS, MUJOCO_ENVS
 
 ROOT = Path(__file__).resolve().parents[1]
 TOLERANCE_M = 0.0015

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from harness.config import resolve
+from harness.config.run_config import resolve
 from metacard.agent import METHOD, MetaCARDAgent
 from metacard.core.protocols import MetaAgent
 from metacard.core.types import TrainBatch, TransitionBatch

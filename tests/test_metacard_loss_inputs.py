@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from harness.config import resolve
+from harness.config.run_config import resolve
 from metacard.agent import GRAD_TERMS, METHOD, MetaCARDAgent
 from metacard.core.encoders import context_features
 from metacard.core.types import Belief, TrainBatch, TransitionBatch

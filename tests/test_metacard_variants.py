@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 
 from harness.cli import main
-from harness.config import resolve
-from harness.grid import expand
-from harness.study import ABLATION_VARIANTS, StudyOptions, make_plan
+from harness.config.run_config import resolve
+from harness.studies.grid import expand
+from harness.studies.study import ABLATION_VARIANTS, StudyOptions, make_plan
 
 
 def test_full_uses_context_aware_features_on_every_family_and_default_takes_the_papers_permission() -> None:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from metaworld.policies import ENV_POLICY_MAP
 
-from harness.budgets import paper_values, suite_options_for
-from harness.config import resolve
+from harness.config.budgets import paper_values, suite_options_for
+from harness.config.run_config import resolve
 from harness.suites import ML1_TASKS, SuiteOptions, make_suite
 from harness.suites.metaworld_ml1 import ML1Env
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 from mlflow import MlflowClient
 
-from harness.config import resolve
+from harness.config.run_config import resolve
 from harness.run import RunOptions, run, run_name
-from harness.tracking import EXPERIMENT_KIND_TAG
+from harness.store.tracking import EXPERIMENT_KIND_TAG
 
 
 def test_run_names_carry_the_variant() -> None:

@@ -13,15 +13,15 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from harness import checkpoint
-from harness.budgets import schedule_for
 from harness.cli import main
-from harness.collect import Episode, Rollout
-from harness.config import resolve
-from harness.onpolicy import TORCH_STREAMS, OnPolicySchedule, trials_from_rollout
-from harness.registry import get_method
+from harness.config.budgets import schedule_for
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
+from harness.store import checkpoint
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.collect import Episode, Rollout
+from harness.training.onpolicy import TORCH_STREAMS, OnPolicySchedule, trials_from_rollout
+from harness.training.trainer import make_trainer
 from metacard.core.device import fetch_means
 from metacard.core.seeding import seed_torch_init, torch_stream
 from tests.device_checks import count_host_copies, host_reads

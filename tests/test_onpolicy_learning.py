@@ -14,11 +14,11 @@ import time
 
 import pytest
 
-from harness.config import resolve
-from harness.protocol import evaluate
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.protocol import evaluate
+from harness.training.trainer import make_trainer
 from metacard.core.seeding import numpy_stream, seed_torch_init, torch_stream
 
 BANDIT = {"suite.horizon": 10, "schedule.num_iterations": 150, "schedule.eval_every": 1000}

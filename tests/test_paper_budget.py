@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from harness.budgets import ENV_GROUPS, env_group, paper_table, paper_values
 from harness.cli import main
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.budgets import ENV_GROUPS, env_group, paper_table, paper_values
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import SuiteOptions, make_suite, suite_kind
 from harness.suites.mujoco import FAMILIES
 from metacard.core.config import flatten
@@ -117,7 +117,7 @@ def test_the_toys_take_their_own_small_sizes_and_only_at_small(method: str) -> N
         a = resolve(method, env, budget=budget).algo
         return a.net.hidden, a.encoder.hidden, a.data.meta_batch, a.data.batch_size, a.net.lr
 
-    toy = ((64, 64), (64, 64), 8, 64, 1e-3)  # harness.budgets.TOY_SMALL_SIZES
+    toy = ((64, 64), (64, 64), 8, 64, 1e-3)  # harness.config.budgets.TOY_SMALL_SIZES
     assert sizes("point-robot", "small") == sizes("point-robot-wind", "small") == toy
     assert sizes("door-close", "small") == ((256, 256), (128, 128), 8, 32, 3e-4)
     assert sizes("point-robot", "smoke") == ((32, 32), (32, 32), 4, 32, 3e-4)

@@ -10,8 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.device import autocast
 from metacard.core.seeding import seed_torch_init

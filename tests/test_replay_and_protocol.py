@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from harness.collect import rollout
-from harness.config import resolve
-from harness.protocol import ProtocolConfig, evaluate
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
 from harness.suites.base import StepResult, Task
-from harness.trainer import make_trainer
-from harness.vec_env import VecMetaEnv
+from harness.training.collect import rollout
+from harness.training.protocol import ProtocolConfig, evaluate
+from harness.training.trainer import make_trainer
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.encoders import context_features
 from metacard.core.seeding import seed_torch_init, torch_stream
 from metacard.core.types import TransitionBatch

@@ -34,8 +34,8 @@ def test_reports_imports_only_the_scientific_stack_and_mlflow() -> None:
 def test_the_paper_task_lists_of_reports_are_the_harness_suites() -> None:
     # reports cannot import harness.suites, so it keeps its own copy of the paper's task order: one
     # list edited without the other would put a task in the wrong table or drop it to "unknown"
-    from harness.inference import GOAL_REVEALED_ENVS
     from harness.suites import ML1_CONTROL_ENVS, ML1_ENVS, MUJOCO_ENVS
+    from harness.suites.inference import GOAL_REVEALED_ENVS
     from reports import labels
 
     assert labels.ML1_ENVS == ML1_ENVS

@@ -10,8 +10,8 @@ from types import SimpleNamespace
 
 from mlflow import MlflowClient
 
-from harness.study import StudyOptions, log_report, make_plan
-from harness.tracking import user_name
+from harness.store.tracking import user_name
+from harness.studies.study import StudyOptions, log_report, make_plan
 from reports.collect import load_runs
 
 

@@ -438,8 +438,8 @@ def test_ties_are_differences_below_display_precision_and_all_ties_bold_nothing(
 
 
 def test_each_suite_is_scored_by_the_metric_it_is_tuned_by() -> None:
+    from harness.studies.tuning.space import OBJECTIVE_METRIC
     from harness.suites import suite_kind
-    from harness.tuning.space import OBJECTIVE_METRIC
     from reports.labels import score_spec
 
     for env in ("door-close", "half-cheetah-dir", "point-robot", "two-armed-bandit"):

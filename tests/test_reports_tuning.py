@@ -7,7 +7,7 @@ import numpy as np
 from optuna.distributions import FloatDistribution
 from optuna.trial import create_trial
 
-from harness.tuning.reporting import MIN_TRIALS_FOR_IMPORTANCE, importance_refusal
+from harness.studies.tuning.reporting import MIN_TRIALS_FOR_IMPORTANCE, importance_refusal
 
 
 def _trials(objectives, wobble=None, seed_offset: float = 0.0):

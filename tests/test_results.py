@@ -13,7 +13,7 @@ import pytest
 from mlflow import MlflowClient
 
 from harness.cli import main as harness_main
-from harness.config import resolve
+from harness.config.run_config import resolve
 from harness.run import RunOptions, run
 from metacard.core.config import json_hash, to_json
 from reports.cli import main as reports_main

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from baselines.rl2 import RL2Agent, RL2Config
-from harness.collect import rollout
-from harness.config import resolve
-from harness.onpolicy import trials_from_rollout
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.collect import rollout
+from harness.training.onpolicy import trials_from_rollout
+from harness.training.trainer import make_trainer
 from metacard.core.protocols import OnPolicyAgent
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
@@ -40,7 +40,7 @@ def _trainer(method: str = "rl2", env: str = "point-robot", **overrides):
     suite = make_suite(env, 0, cfg.suite)
     probe = suite.make_env()
     seed_torch_init(0)
-    from harness.registry import get_method
+    from harness.config.registry import get_method
 
     agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
     return cfg, suite, agent, make_trainer([cfg], [suite], agent)

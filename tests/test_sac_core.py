@@ -22,8 +22,8 @@ import baselines.ccm
 import baselines.pearl
 import baselines.sfc
 import metacard.agent
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from metacard.core.nets import MLP, EnsembleMLP, TanhGaussianPolicy
 from metacard.core.sac import Temperature, soft_update, temperature_loss
 from metacard.core.seeding import seed_torch_init

@@ -22,11 +22,11 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from harness import checkpoint
 from harness.cli import main
-from harness.config import resolve
+from harness.config.run_config import resolve
 from harness.run import CHECKPOINT_TAG, RunOptions, run
-from harness.tracking import END_REASON_TAG, INTERRUPTED_TAG
+from harness.store import checkpoint
+from harness.store.tracking import END_REASON_TAG, INTERRUPTED_TAG
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -227,8 +227,8 @@ def test_checkpoint_that_does_not_fit_the_code_leaves_its_run_killed_with_a_reas
 STUDY = """
 import json, sys
 from pathlib import Path
-from harness.executors import LocalExecutor, run_grid
-from harness.grid import expand
+from harness.studies.executors import LocalExecutor, run_grid
+from harness.studies.grid import expand
 from harness.run import RunOptions
 
 if __name__ == "__main__":  # spawned workers import this file again
@@ -270,7 +270,7 @@ def test_two_concurrent_studies_on_a_new_store_train_every_cell_once(tmp_path: P
 OPEN_STORE = """
 import sys, time
 from pathlib import Path
-from harness.tracking import open_experiment
+from harness.store.tracking import open_experiment
 
 uri, barrier, me = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
 (barrier / me).touch()

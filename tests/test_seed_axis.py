@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
 from metacard.core.seeds import merge_states, split_state
 from metacard.core.types import DataSpec, TrainBatch, TransitionBatch

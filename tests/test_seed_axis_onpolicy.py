@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from baselines.varibad import stack_trials
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
 from metacard.core.protocols import TrialBatch
 from metacard.core.seeds import split_state

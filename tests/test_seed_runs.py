@@ -9,10 +9,10 @@ from pathlib import Path
 import mlflow
 import pytest
 
-from harness import checkpoint
 from harness.cli import main
-from harness.config import resolve
+from harness.config.run_config import resolve
 from harness.run import RunOptions, run, run_seeds
+from harness.store import checkpoint
 
 ENV = "point-robot"
 SETS = {"schedule.num_iterations": 3, "schedule.eval_every": 1, "schedule.checkpoint_every": 1}
@@ -119,7 +119,7 @@ def test_cli_seeds_makes_one_run_per_seed_prints_each_seeds_hint_and_refuses_a_r
     out = capsys.readouterr().out
     assert "seed 3: finished: MLflow run" in out and "seed 4: finished: MLflow run" in out
     # one iteration leaves the policy near-uniform: each seed's verdict is printed under its own name,
-    # marked as expected at smoke (harness.diagnostics.verdict, docs/metrics.md)
+    # marked as expected at smoke (harness.training.diagnostics.verdict, docs/metrics.md)
     hints = [line for line in out.splitlines() if "hint:" in line]
     assert [line.split(":")[0] for line in hints] == ["seed 3", "seed 4"]
     assert all("policy still near-uniform" in h and "expected at the smoke budget" in h for h in hints)

@@ -10,8 +10,8 @@ import torch
 from torch import nn
 
 from baselines.sfc import SFCConfig, reward_regression_loss, sf_td_loss, sf_td_target
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
 from tests.test_pearl import (

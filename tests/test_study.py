@@ -22,11 +22,11 @@ from filelock import FileLock
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.executors import CellResult, DaskExecutor, Outcome, group_name, guarded, run_grid, seed_groups
-from harness.grid import expand
-from harness.locks import FileLock as FileLockOfRun
 from harness.run import LOCK_NAME, RunOptions, run, run_folder
-from harness.study import StudyOptions, StudyResult, paper_table, tsne
+from harness.store.locks import FileLock as FileLockOfRun
+from harness.studies.executors import CellResult, DaskExecutor, Outcome, group_name, guarded, run_grid, seed_groups
+from harness.studies.grid import expand
+from harness.studies.study import StudyOptions, StudyResult, paper_table, tsne
 from reports.collect import load_runs
 
 OVERRIDES = {"schedule.num_iterations": 2, "schedule.num_train_steps_per_itr": 5}
@@ -356,7 +356,7 @@ def test_batch_seeds_defaults_to_on_for_a_cuda_device(monkeypatch: pytest.Monkey
 def test_cli_batch_seeds_reaches_the_study(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], mlflow_uri: str
 ) -> None:
-    import harness.study
+    import harness.studies.study
 
     seen = []
 
@@ -364,7 +364,7 @@ def test_cli_batch_seeds_reaches_the_study(
         seen.append(opts.batch_seeds)
         raise ValueError("stop here")
 
-    monkeypatch.setattr(harness.study, "run_study", spy)
+    monkeypatch.setattr(harness.studies.study, "run_study", spy)
     for flag in ([], ["--batch-seeds"], ["--no-batch-seeds"]):
         assert main(["study", "paper_table", "--tracking-uri", mlflow_uri, *flag]) == 2
     assert seen == [None, True, False]

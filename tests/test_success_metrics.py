@@ -12,9 +12,9 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.protocol import ProtocolConfig, eval_metrics, evaluate_splits
 from harness.suites import SuiteOptions, make_suite, suite_kind
-from harness.vec_env import VecMetaEnv
+from harness.training.protocol import ProtocolConfig, eval_metrics, evaluate_splits
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import DataSpec
 from reports.labels import score_spec
 from reports.pipeline import render_all

@@ -15,7 +15,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
-from harness.tracking import (
+from harness.store.tracking import (
     BENCHMARK_EXPERIMENT_TAG,
     REPORT_EXPERIMENT_TAG,
     create_run,

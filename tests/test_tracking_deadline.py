@@ -2,7 +2,7 @@
 stops with one line and exit 2, unmarked, and the same command resumes it once the server is back.
 
 The end-to-end test puts a real ``mlflow server`` behind a proxy that can answer 503 to everything but the
-``/health`` and experiments-search probes of `harness.tracking.check_reachable` (a load balancer in front of a
+``/health`` and experiments-search probes of `harness.store.tracking.check_reachable` (a load balancer in front of a
 failing backend)."""
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from mlflow.protos.databricks_pb2 import (
 )
 from mlflow.tracking import MlflowClient
 
-from harness.tracking import (
+from harness.store.tracking import (
     DEADLINE_ENV,
     DEFAULT_DEADLINE_S,
     HttpRetries,

@@ -14,11 +14,11 @@ from optuna.distributions import FloatDistribution
 from optuna.trial import TrialState
 
 from harness.cli import main
-from harness.presets import load_preset, save_preset
-from harness.tracking import user_name
-from harness.tune import Fixed, Range, parse_space
-from harness.tuning import reporting
-from harness.tuning import storage as tune_storage
+from harness.config.presets import load_preset, save_preset
+from harness.store.tracking import user_name
+from harness.studies.tune import Fixed, Range, parse_space
+from harness.studies.tuning import reporting
+from harness.studies.tuning import storage as tune_storage
 
 STUDY = "metacard-point-robot-wind-smoke"  # a dynamics family: λ acts (φ(s', z) with f and h)
 TINY = ["--set", "schedule.num_iterations=1", "--set", "schedule.num_train_steps_per_itr=2"]

@@ -20,12 +20,12 @@ from baselines.varibad import (
     stack_buffer_states,
     subsample,
 )
-from harness.collect import rollout
-from harness.config import resolve
-from harness.onpolicy import trials_from_rollout
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import make_suite
-from harness.trainer import make_trainer
+from harness.training.collect import rollout
+from harness.training.onpolicy import trials_from_rollout
+from harness.training.trainer import make_trainer
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch

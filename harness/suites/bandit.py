@@ -15,8 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.suites import SuiteOptions
-from harness.suites.base import Split, StepResult, SuiteInfo, Task
+from harness.suites.base import Split, StepResult, SuiteInfo, SuiteOptions, Task
 
 GOOD_ARM_RANGE = (0.7, 0.9)
 """Success probability of the good arm; the bad arm pays with 1 − p."""

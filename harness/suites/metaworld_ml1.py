@@ -14,8 +14,7 @@ from typing import Any
 import metaworld
 import numpy as np
 
-from harness.suites import SuiteOptions
-from harness.suites.base import Split, StepResult, SuiteInfo, Task
+from harness.suites.base import Split, StepResult, SuiteInfo, SuiteOptions, Task
 
 DEFAULT_HORIZON = 150
 """MetaCURE's ``max_path_length`` for Meta-World."""
@@ -39,7 +38,7 @@ V1_REWARD_WARNING = (
     " <= 0 on some or all of their success steps on 7 of the 10 ML1 tasks (all of them on door-unlock,"
     " button-press, handle-press and plate-slide-back); success is still v3's (docs/environments.md)"
 )
-"""Printed once per resolved run that asks for v1 on an ML1 task (`harness.config.resolve`)."""
+"""Printed once per resolved run that asks for v1 on an ML1 task (`harness.config.run_config.resolve`)."""
 
 
 def _v3_name(name: str) -> str:

@@ -21,8 +21,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
-from harness.suites import SuiteOptions
-from harness.suites.base import Split, StepResult, SuiteInfo, Task
+from harness.suites.base import Split, StepResult, SuiteInfo, SuiteOptions, Task
 
 DEFAULT_HORIZON = 200
 

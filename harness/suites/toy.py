@@ -16,8 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.suites import SuiteOptions
-from harness.suites.base import Split, StepResult, SuiteInfo, Task
+from harness.suites.base import Split, StepResult, SuiteInfo, SuiteOptions, Task
 
 ACTION_SCALE = 0.1
 """Position change per step for a unit action (PEARL's action bound)."""

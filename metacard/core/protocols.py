@@ -149,7 +149,7 @@ class TrialBatch:
 
 @runtime_checkable
 class OnPolicyAgent(MetaAgent, Protocol):
-    """A recurrent agent trained by PPO on whole trials (`harness.onpolicy.OnPolicyTrainer`).
+    """A recurrent agent trained by PPO on whole trials (`harness.training.onpolicy.OnPolicyTrainer`).
 
     Acting follows `MetaAgent`, with recurrent semantics: the belief is the recurrent state,
     zeroed only at ``reset`` (a new task, i.e. a new trial) and carried across episodes;

@@ -19,10 +19,10 @@ import optuna
 from mlflow.tracking import MlflowClient
 from optuna.trial import FrozenTrial
 
-from harness.tracking import TrackingError
-from harness.tuning.options import StudyOptions
-from harness.tuning.space import TuneSpec
-from harness.tuning.tracking import child_runs, set_tags
+from harness.store.tracking import TrackingError
+from harness.studies.tuning.options import StudyOptions
+from harness.studies.tuning.space import TuneSpec
+from harness.studies.tuning.tracking import child_runs, set_tags
 
 HEARTBEAT_INTERVAL_S = 60
 """How often a running trial records that its process is alive."""

@@ -1,7 +1,7 @@
 """What the training loops are given and what they report: the off-policy schedule (PEARL §1.5,
 every SAC-family method), the on-policy schedule (RL², variBAD) and one iteration's log.
 
-Pure data with no harness imports, so the budget tables (`harness.budgets`), the run config and
+Pure data with no harness imports, so the budget tables (`harness.config.budgets`), the run config and
 both loops can all import it without importing each other.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from harness.protocol import EvalResult
+from harness.training.protocol import EvalResult
 from metacard.core.config import check
 
 

@@ -11,8 +11,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from harness.config import resolve
-from harness.registry import get_method
+from harness.config.registry import get_method
+from harness.config.run_config import resolve
 from harness.suites import suite_kind
 
 OBJECTIVE_METRIC = {"metaworld-ml1": "eval/test/success_rate", "mujoco": "eval/test/return", "toy": "eval/test/return"}

@@ -14,9 +14,9 @@ from mlflow.entities import Metric, RunTag
 from mlflow.tracking import MlflowClient
 from optuna.trial import FrozenTrial, TrialState
 
-from harness.tuning.space import TuneSpec
-from harness.tuning.storage import storage_label
-from harness.tuning.tracking import now_ms
+from harness.studies.tuning.space import TuneSpec
+from harness.studies.tuning.storage import storage_label
+from harness.studies.tuning.tracking import now_ms
 
 
 def log_best(client: MlflowClient, parent_id: str, study: optuna.Study) -> FrozenTrial | None:
@@ -143,8 +143,8 @@ def log_plots(
 
 
 def export_best(study: optuna.Study, spec: TuneSpec, name: str, directory: Path | None, url: str) -> Path:
-    """Write the best trial's parameters as preset ``name`` (harness/presets.py)."""
-    from harness.presets import save_preset
+    """Write the best trial's parameters as preset ``name`` (harness/config/presets.py)."""
+    from harness.config.presets import save_preset
 
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         raise ValueError(f"study {study.study_name!r} has no completed trial yet; nothing to export")

@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from harness.grid import Cell
+from harness.studies.grid import Cell
 
 if TYPE_CHECKING:
     from harness.run import RunOptions, RunOutcome
@@ -327,7 +327,7 @@ class CellResult:
 def finished_runs(tracking_uri: str, experiment: str) -> dict[str, str]:
     """config_hash -> run id of the FINISHED runs of ``experiment``, creating the experiment if needed
     (here, once, rather than racing in every worker)."""
-    from harness.tracking import Tracker
+    from harness.store.tracking import Tracker
 
     tracker = Tracker(tracking_uri, experiment)
     found: dict[str, str] = {}

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from harness.catalog import BUDGETS, unknown
-from harness.protocol import ProtocolConfig
-from harness.schedule import OffPolicySchedule, OnPolicySchedule
 from harness.suites import ML1_TASKS, TOY_ENVS, SuiteOptions, task_changes
+from harness.training.protocol import ProtocolConfig
+from harness.training.schedule import OffPolicySchedule, OnPolicySchedule
 from metacard.core.config import with_overrides
 
 Budget = Literal["smoke", "small", "paper"]
@@ -46,7 +46,7 @@ class PaperValue:
     """One paper-budget value: the run-config key, our value, the reference's and its source."""
 
     key: str
-    """Dotted key of `harness.config.RunConfig` (``algo.ppo.clip``, ``schedule.num_epochs``, ...)."""
+    """Dotted key of `harness.config.run_config.RunConfig` (``algo.ppo.clip``, ``schedule.num_epochs``, ...)."""
     value: Any
     """What the paper budget resolves to."""
     source: str

@@ -13,8 +13,8 @@ from mlflow.tracking import MlflowClient
 
 # the race-safe one (store lock, create-or-get, artifacts beside a SQLite store): tuning workers
 # start at once and would otherwise race MLflow's migrations and create_experiment
-from harness.tracking import create_run, open_experiment
-from harness.tuning.space import TuneSpec
+from harness.store.tracking import create_run, open_experiment
+from harness.studies.tuning.space import TuneSpec
 
 __all__ = ["child_runs", "create_run", "now_ms", "open_experiment", "parent_run", "set_tags"]
 

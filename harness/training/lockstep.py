@@ -1,16 +1,17 @@
 """What every training loop of K seeds in lockstep shares (docs/seeds.md): one agent for all seeds, one
-iteration count, and per-seed state (`harness.offpolicy.SeedRun`, `harness.onpolicy.OnPolicySeed`) that
-checkpoints as K separate states, each exactly what that seed run alone would save."""
+iteration count, and per-seed state (`harness.training.offpolicy.SeedRun`,
+`harness.training.onpolicy.OnPolicySeed`) that checkpoints as K separate states, each exactly what that seed
+run alone would save."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-from harness.config import RunConfig
-from harness.protocol import EvalResult, eval_tasks, evaluate_seed_splits
+from harness.config.run_config import RunConfig
 from harness.suites.base import TaskSuite
-from harness.vec_env import VecMetaEnv
+from harness.training.protocol import EvalResult, eval_tasks, evaluate_seed_splits
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.seeds import merge_states, split_state
 
 

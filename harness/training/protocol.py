@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from harness.collect import Episode, rollout
 from harness.suites.base import Task, TaskSuite
-from harness.vec_env import VecMetaEnv
+from harness.training.collect import Episode, rollout
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.config import check
 from metacard.core.protocols import MetaAgent
 

@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from harness.collect import rollout
-from harness.config import RunConfig
-from harness.diagnostics import ReplayReturn, log_pi_above_uniform
-from harness.lockstep import Lockstep
-from harness.protocol import eval_metrics
-from harness.schedule import IterationLog
+from harness.config.run_config import RunConfig
 from harness.suites.base import TaskSuite
-from harness.vec_env import VecMetaEnv
+from harness.training.collect import rollout
+from harness.training.diagnostics import ReplayReturn, log_pi_above_uniform
+from harness.training.lockstep import Lockstep
+from harness.training.protocol import eval_metrics
+from harness.training.schedule import IterationLog
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.buffers import MultiTaskReplay
 from metacard.core.device import add_stats, autocast, fetch_seed_means, restore_generator
 from metacard.core.protocols import MetaAgent
@@ -88,7 +88,7 @@ class OffPolicyTrainer(Lockstep):
     Seeds run in lockstep: every phase collects all seeds' slots in one rollout (seed-major slots, one
     batched policy call per step), every gradient step updates all seeds in one batched call, and each
     seed's draws come from its own streams, so seed k's numbers are those of seed k run alone.
-    Implements `harness.trainer.Trainer`.
+    Implements `harness.training.trainer.Trainer`.
     """
 
     def __init__(self, cfgs: Sequence[RunConfig], suites: Sequence[TaskSuite], agent: MetaAgent) -> None:

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from harness.diagnostics import reduce_episode
-from harness.vec_env import VecMetaEnv
+from harness.training.diagnostics import reduce_episode
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.buffers import FIELDS
 from metacard.core.protocols import MetaAgent
 
@@ -31,7 +31,7 @@ class Episode:
     """Any step of the episode reported success (Meta-World's episode success)."""
     length: int
     diagnostics: dict[str, float] = field(default_factory=dict)
-    """The suite's step diagnostics reduced over the episode (`harness.diagnostics.reduce_episode`)."""
+    """The suite's step diagnostics reduced over the episode (`harness.training.diagnostics.reduce_episode`)."""
 
 
 @dataclass

@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from harness.config import RunConfig, resolve
+from harness.config.run_config import RunConfig, resolve
 
 DEFAULT_VARIANT = "default"
 

@@ -1,6 +1,6 @@
 """What `harness.run` needs from a training loop, and the loop of each method family.
 
-The loops (`harness.offpolicy`, `harness.onpolicy`) import only the schedules and the run config,
+The loops (`harness.training.offpolicy`, `harness.training.onpolicy`) import only the schedules and the run config,
 never this module, so the import graph has no cycle: trainer -> loops -> config -> budgets -> schedule.
 """
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
-from harness.offpolicy import OffPolicyTrainer
-from harness.onpolicy import OnPolicyTrainer
-from harness.registry import get_method
-from harness.schedule import IterationLog
+from harness.config.registry import get_method
+from harness.training.offpolicy import OffPolicyTrainer
+from harness.training.onpolicy import OnPolicyTrainer
+from harness.training.schedule import IterationLog
 
 __all__ = ["IterationLog", "Trainer", "make_trainer"]
 

@@ -33,11 +33,11 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from harness.tracking import TrackingError, default_tracking_uri
-from harness.tuning.objective import Objective
-from harness.tuning.options import PRUNERS, StudyOptions, TuneResult
-from harness.tuning.reporting import after_trial, export_best, summarise
-from harness.tuning.space import (
+from harness.store.tracking import TrackingError, default_tracking_uri
+from harness.studies.tuning.objective import Objective
+from harness.studies.tuning.options import PRUNERS, StudyOptions, TuneResult
+from harness.studies.tuning.reporting import after_trial, export_best, summarise
+from harness.studies.tuning.space import (
     OBJECTIVE_METRIC,
     SEARCH_PARAMS,
     Fixed,
@@ -48,7 +48,7 @@ from harness.tuning.space import (
     parse_space,
     validate,
 )
-from harness.tuning.storage import (
+from harness.studies.tuning.storage import (
     HEARTBEAT_GRACE_S,
     HEARTBEAT_INTERVAL_S,
     MAX_RETRIES,
@@ -59,7 +59,7 @@ from harness.tuning.storage import (
     open_study,
     storage_label,
 )
-from harness.tuning.tracking import open_experiment, parent_run
+from harness.studies.tuning.tracking import open_experiment, parent_run
 from metacard.core.device import resolve_device
 
 __all__ = [

@@ -7,7 +7,8 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
-from harness.budgets import (
+from harness.catalog import unknown
+from harness.config.budgets import (
     algo_overrides_for,
     check_budget,
     paper_values,
@@ -15,10 +16,9 @@ from harness.budgets import (
     schedule_for,
     suite_options_for,
 )
-from harness.catalog import unknown
-from harness.protocol import ProtocolConfig
-from harness.registry import get_method
+from harness.config.registry import get_method
 from harness.suites import SuiteOptions, suite_kind, task_changes
+from harness.training.protocol import ProtocolConfig
 from metacard.core.config import check, flatten, json_hash, to_json, with_overrides
 from metacard.core.device import PRECISIONS
 

@@ -28,8 +28,8 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
-from harness.locks import FileLock, LockBusy
-from harness.provenance import SOURCE_ENV, git_sha  # noqa: F401 - git_sha is part of this module's API
+from harness.store.locks import FileLock, LockBusy
+from harness.store.provenance import SOURCE_ENV, git_sha  # noqa: F401 - git_sha is part of this module's API
 
 MAX_BATCH = 1000  # MLflow's log_batch limit on metrics
 MAX_PARAMS = 100  # and on params

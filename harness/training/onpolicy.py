@@ -1,10 +1,10 @@
 """The on-policy meta-training loop shared by the recurrent PPO methods (RL², variBAD).
 
 Each iteration: sample ``num_tasks`` train tasks -> one trial of ``episodes_per_trial``
-episodes on each, all slots stepped together (`harness.collect.rollout`: one batched recurrent
+episodes on each, all slots stepped together (`harness.training.collect.rollout`: one batched recurrent
 forward per step) -> the trials, padded into a `TrialBatch`, go to ``agent.learn`` (PPO epochs
 over minibatches of whole trials; variBAD's VAE steps) -> meta-test every ``eval_every``
-iterations with `harness.protocol.evaluate_seeds`, exactly as the off-policy loop does. K seeds
+iterations with `harness.training.protocol.evaluate_seeds`, exactly as the off-policy loop does. K seeds
 (docs/seeds.md) share every step: their slots sit side by side in one vector env. Collection and
 learning are separate calls; the loop holds no method logic and computes no loss.
 
@@ -25,13 +25,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from harness.collect import Rollout, rollout
-from harness.config import RunConfig
-from harness.lockstep import Lockstep
-from harness.protocol import eval_metrics
-from harness.schedule import IterationLog, OnPolicySchedule
+from harness.config.run_config import RunConfig
 from harness.suites.base import TaskSuite
-from harness.vec_env import VecMetaEnv
+from harness.training.collect import Rollout, rollout
+from harness.training.lockstep import Lockstep
+from harness.training.protocol import eval_metrics
+from harness.training.schedule import IterationLog, OnPolicySchedule
+from harness.training.vec_env import VecMetaEnv
 from metacard.core.device import fetch_seed_means, restore_generator
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
 from metacard.core.seeding import numpy_stream, torch_stream
@@ -122,7 +122,7 @@ class OnPolicyTrainer(Lockstep):
     Seeds run in lockstep: each iteration collects every seed's trials in one rollout (seed-major slots,
     one batched recurrent step per env step) and learns from them in one batched ``learn``; seed k's
     draws come from its own streams, so its numbers are those of seed k run alone.
-    Implements `harness.trainer.Trainer`; the agent must implement `OnPolicyAgent`.
+    Implements `harness.training.trainer.Trainer`; the agent must implement `OnPolicyAgent`.
     """
 
     def __init__(self, cfgs: Sequence[RunConfig], suites: Sequence[TaskSuite], agent: OnPolicyAgent) -> None:

@@ -8,7 +8,7 @@
   checkpoint is meta-tested again with many trials on 10 test tasks, the posterior means are
   logged as ``latents_tsne.npz`` and embedded → Fig. 6 with separation scores.
 
-Each study runs its grid (`harness.executors.run_grid`: FINISHED cells are reused, interrupted
+Each study runs its grid (`harness.studies.executors.run_grid`: FINISHED cells are reused, interrupted
 ones resume, a failing cell fails alone), renders what finished into ``reports/out/<study>/``
 and logs those files to one "report" run in the sibling experiment ``<experiment>-reports``
 (tag ``kind=report``; no method/env/seed tags, so ``reports`` skips it; not in the study's own
@@ -28,7 +28,10 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
 
-from harness.executors import (
+from harness.config.registry import method_names
+from harness.store.tracking import default_tracking_uri, report_experiment_name
+from harness.studies import report
+from harness.studies.executors import (
     CellResult,
     Outcome,
     absolute_tracking_uri,
@@ -36,10 +39,8 @@ from harness.executors import (
     print_progress,
     run_grid,
 )
-from harness.grid import DEFAULT_VARIANT, Cell, expand
-from harness.registry import method_names
+from harness.studies.grid import DEFAULT_VARIANT, Cell, expand
 from harness.suites import ML1_ENVS, MUJOCO_ENVS
-from harness.tracking import default_tracking_uri, report_experiment_name
 
 STUDY_NAMES = ("paper_table", "ablation", "tsne")
 SUITES = {"ml1": ML1_ENVS, "mujoco": MUJOCO_ENVS}
@@ -93,7 +94,7 @@ class StudyOptions:
     """One line per finished cell on stderr."""
     batch_seeds: bool | None = None
     """Train the seeds of each cell together in one job, as one batched agent
-    (`harness.executors.run_grid`); None: on when the study's device is a CUDA device."""
+    (`harness.studies.executors.run_grid`); None: on when the study's device is a CUDA device."""
 
     def seeds_batched(self) -> bool:
         """``batch_seeds`` with its default resolved (``device="auto"`` by `resolve_device`)."""
@@ -204,7 +205,15 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
     progress = print_progress(len(cells)) if opts.progress else None
     results = run_grid(cells, run_opts, executor, progress, batch_seeds=batched)
 
-    files, errors = _render_tables(uri, plan, opts)
+    files, errors = report.render_tables(
+        uri,
+        plan.out_dir,
+        plan.experiment,
+        budget=opts.budget,
+        methods=plan.methods,
+        envs=plan.envs,
+        reps=opts.bootstrap_reps,
+    )
     embed_failures: list[Outcome] = []
     separation: dict[str, dict[str, float]] = {}
     if study == "tsne":
@@ -245,25 +254,6 @@ def _expand(plan: Plan, opts: StudyOptions) -> list[Cell]:
 # ---- rendering ------------------------------------------------------------------------------
 
 
-def _render_tables(uri: str, plan: Plan, opts: StudyOptions) -> tuple[dict[str, Path], list[str]]:
-    from reports.errors import ReportInputError
-    from reports.pipeline import render_all
-
-    try:
-        files = render_all(
-            uri,
-            plan.out_dir,
-            [plan.experiment],
-            budget=opts.budget,
-            methods=plan.methods,
-            envs=plan.envs,
-            reps=opts.bootstrap_reps,
-        )
-    except ReportInputError as exc:
-        return {}, [f"tables: {exc}"]
-    return dict(files), []
-
-
 def _write_failures(out_dir: Path, results: list[CellResult], embed_failures: list[Outcome]) -> Path | None:
     """Tracebacks of the failed cells and embeddings (the summary shows their first lines only)."""
     path = out_dir / "failed_cells.txt"
@@ -295,7 +285,7 @@ def log_report(
     uri: str, plan: Plan, opts: StudyOptions, results: list[CellResult], files: Mapping[str, Path], wall_s: float
 ) -> str:
     """Log ``files`` to the study's report run, in experiment ``<plan.experiment>-reports``
-    (`harness.tracking.open_report_experiment`): the same run for the same study selection, so
+    (`harness.store.tracking.open_report_experiment`): the same run for the same study selection, so
     rerunning a finished study adds no run. Tags describe the study; no benchmark tags.
 
     The first render creates the run (tag ``kind=report``) with the ``study.*`` tags of that
@@ -308,7 +298,7 @@ def log_report(
 
     from mlflow.entities import RunTag
 
-    from harness.tracking import create_run, open_report_experiment
+    from harness.store.tracking import create_run, open_report_experiment
 
     client, experiment_id = open_report_experiment(uri, plan.experiment)
     key = _report_key(plan, opts)
@@ -367,18 +357,18 @@ def embed_latents(job: EmbedJob) -> str:
 
     Two references for the separation score (on ML1 the context's observations carry the
     task's object positions, so separation alone shows little): ``context_features`` [K, 2·O + A + 1],
-    the mean transition of the context each z was inferred from (`harness.protocol.context_features`),
+    the mean transition of the context each z was inferred from (`harness.training.protocol.context_features`),
     and ``z_untrained`` [K, Z], the same protocol and streams run by the run's iteration-0 agent
     (same seed, no checkpoint loaded). The second doubles the step's cost."""
     import numpy as np
     import torch
     from mlflow.tracking import MlflowClient
 
-    from harness import checkpoint
-    from harness.protocol import evaluate
-    from harness.registry import get_method
+    from harness.config.registry import get_method
+    from harness.store import checkpoint
     from harness.suites import make_suite
-    from harness.vec_env import VecMetaEnv
+    from harness.training.protocol import evaluate
+    from harness.training.vec_env import VecMetaEnv
     from metacard.core.config import json_hash
     from metacard.core.seeding import numpy_stream, seed_torch_init, torch_stream
 
@@ -476,15 +466,10 @@ def render_tsne_latents(
 ) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
     """Fig. 6 from the ``latents_tsne.npz`` of the study's runs on ``env`` (per method and
     variant its smallest seed): ``tsne_<env>.png`` and ``tsne_<env>.md``, with the scores by panel."""
-    from reports.labels import PAPER_METHOD_ORDER, method_label, ordered_rows
-    from reports.pipeline import render_tsne_runs
-
-    done = [r for r in results if r.run_id is not None and r.cell.env == env]
-    runs = []
-    for method, variant in ordered_rows({(r.cell.method, r.cell.variant) for r in done}, PAPER_METHOD_ORDER):
-        run = min((r for r in done if (r.cell.method, r.cell.variant) == (method, variant)), key=lambda r: r.cell.seed)
-        runs.append((f"{method_label(method, variant)} (seed {run.cell.seed})", run.run_id))
-    return render_tsne_runs(uri, out_dir, env, runs, TSNE_ARTIFACT, "test", random_state)
+    runs: dict[tuple[str, str], tuple[int, str]] = {}
+    for r in sorted((r for r in results if r.run_id is not None and r.cell.env == env), key=lambda r: -r.cell.seed):
+        runs[(r.cell.method, r.cell.variant)] = (r.cell.seed, str(r.run_id))
+    return report.render_tsne(uri, out_dir, env, runs, TSNE_ARTIFACT, random_state)
 
 
 # ---- summary --------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""``harness tune``'s parts (docs/tuning.md); the driver and the public names are in ``harness/tune.py``.
+"""``harness tune``'s parts (docs/tuning.md); the driver and the public names are in ``harness/studies/tune.py``.
 
 - ``space.py``: the searched parameters, their parsing, ``TuneSpec`` (what one study optimises) and its validation.
 - ``options.py``: ``StudyOptions`` (how to run a study) and ``TuneResult``.

@@ -19,10 +19,10 @@ import optuna
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from harness.tuning.options import StudyOptions
-from harness.tuning.space import Fixed, TuneSpec
-from harness.tuning.storage import requeue
-from harness.tuning.tracking import child_runs, create_run, now_ms, open_experiment, set_tags
+from harness.studies.tuning.options import StudyOptions
+from harness.studies.tuning.space import Fixed, TuneSpec
+from harness.studies.tuning.storage import requeue
+from harness.studies.tuning.tracking import child_runs, create_run, now_ms, open_experiment, set_tags
 
 
 class Intermediate:
@@ -38,7 +38,7 @@ class Intermediate:
 
     def start(self, keys: list[str]) -> None:
         """The runs trained next, together: their iteration logs arrive one per run and iteration, in this
-        order (`harness.trainer.Trainer.run_iteration`)."""
+        order (`harness.training.trainer.Trainer.run_iteration`)."""
         self.batch, self.calls = keys, 0
 
     def __call__(self, log: Any) -> None:

@@ -1,0 +1,58 @@
+"""The one place `harness` calls `reports`: a study's tables and figures, Fig. 6 from its latents, and the
+published results record `harness reproduce` reruns. Each import stays inside its function, so the CLI and the
+training path never load pandas or matplotlib (tests/test_layers.py pins that this is the only such module)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+
+def render_tables(
+    uri: str,
+    out_dir: Path,
+    experiment: str,
+    *,
+    budget: str,
+    methods: Sequence[str],
+    envs: Sequence[str],
+    reps: int,
+) -> tuple[dict[str, Path], list[str]]:
+    """Table 1, the curves and the captions of one study's experiment; a report error becomes a line of
+    ``errors`` (e.g. nothing finished yet), not an exception, so the study's summary still prints."""
+    from reports.errors import ReportInputError
+    from reports.pipeline import render_all
+
+    try:
+        files = render_all(uri, out_dir, [experiment], budget=budget, methods=methods, envs=envs, reps=reps)
+    except ReportInputError as exc:
+        return {}, [f"tables: {exc}"]
+    return dict(files), []
+
+
+def render_tsne(
+    uri: str,
+    out_dir: Path,
+    env: str,
+    runs: Mapping[tuple[str, str], tuple[int, str]],
+    artifact: str,
+    random_state: int = 0,
+) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
+    """Fig. 6 on ``env``: one panel per (method, variant) of ``runs`` (-> (seed, run id)), in the paper's order,
+    from each run's ``artifact``. Raises ``ValueError`` (reports' ReportInputError) when nothing can be drawn."""
+    from reports.labels import PAPER_METHOD_ORDER, method_label, ordered_rows
+    from reports.pipeline import render_tsne_runs
+
+    panels = []
+    for method, variant in ordered_rows(set(runs), PAPER_METHOD_ORDER):
+        seed, run_id = runs[(method, variant)]
+        panels.append((f"{method_label(method, variant)} (seed {seed})", run_id))
+    return render_tsne_runs(uri, out_dir, env, panels, artifact, "test", random_state)
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """One results file (`reports.results`), validated: schema, hash, complete."""
+    from reports.results import read_record as read
+
+    return read(path)

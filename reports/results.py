@@ -89,7 +89,7 @@ def command(config: Mapping[str, Any]) -> str:
 
 
 def grad_steps_per_iteration(config: Mapping[str, Any]) -> int:
-    """Gradient steps of one training iteration (`harness.training.schedule`): SAC-family ``num_train_steps_per_itr``
+    """Gradient steps of one training iteration (`harness.config.schedule`): SAC-family ``num_train_steps_per_itr``
     updates, or PPO's epochs × minibatches."""
     schedule = config["schedule"]
     if "num_train_steps_per_itr" in schedule:

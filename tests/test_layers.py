@@ -1,4 +1,5 @@
-"""The folder tree is the architecture (docs/architecture.md): who may import whom, pinned on the source.
+"""The folder tree is the architecture (docs/architecture.md): who may import whom inside the project, pinned
+on the source. The rules between top-level packages and third-party libraries are tests/test_repo.py's.
 
 Every import counts, module-level or inside a function (a lazy import is still a dependency); only
 ``if TYPE_CHECKING:`` blocks are skipped, since they never run."""
@@ -48,7 +49,9 @@ def _imported(name: str, tree: ast.AST) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(
+                    package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else [])
+                )
             found.add(base)
             found.update(f"{base}.{alias.name}" for alias in node.names)
         for child in ast.iter_child_nodes(node):
@@ -64,9 +67,7 @@ def graph() -> dict[str, frozenset[str]]:
 
 
 def _importers_of(prefix: str) -> dict[str, set[str]]:
-    return {
-        m: {d for d in deps if d == prefix or d.startswith(prefix + ".")} for m, deps in graph().items()
-    }
+    return {m: {d for d in deps if d == prefix or d.startswith(prefix + ".")} for m, deps in graph().items()}
 
 
 def _inside(module: str, *prefixes: str) -> bool:
@@ -124,9 +125,8 @@ def test_harness_calls_reports_in_one_place() -> None:
         # training knows the config and the suites, not where results go
         ("harness.training", ("harness.store", "harness.run", "harness.reproduce", "harness.studies")),
         ("harness.suites", ("harness.config", "harness.training", "harness.store", "harness.run")),
-        # the methods and the core are the library: they never import the harness or the reports
-        ("metacard", ("harness", "reports", "baselines")),
-        ("baselines", ("harness", "reports")),
+        # the config is values: it names suites and methods, never the loops that read it
+        ("harness.config", ("harness.training", "harness.store", "harness.run", "harness.studies")),
     ],
 )
 def test_layer_imports(layer: str, forbidden: tuple[str, ...]) -> None:
@@ -136,3 +136,9 @@ def test_layer_imports(layer: str, forbidden: tuple[str, ...]) -> None:
         if _inside(m, layer) and any(_inside(d, *forbidden) for d in deps)
     }
     assert bad == {}
+
+
+def test_the_loops_know_neither_the_budgets_nor_the_trainer_that_picks_them() -> None:
+    g = graph()
+    loops = ("harness.training.offpolicy", "harness.training.onpolicy")
+    assert all("harness.config.budgets" not in g[m] and "harness.training.trainer" not in g[m] for m in loops)

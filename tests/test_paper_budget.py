@@ -5,8 +5,6 @@ Meta-World's reward version, variBAD's KL reduction, PPO learning-rate annealing
 
 from __future__ import annotations
 
-import ast
-import re
 from pathlib import Path
 
 import metaworld
@@ -225,20 +223,3 @@ def test_ccm_infonce_trains_w_after_pretraining_only_when_always(mode: str, w_mo
     assert stats["phase/pretrain"] == 0.0 and np.isfinite(float(stats["loss/contrastive"]))
     assert (not torch.equal(w, agent.score.weight)) == w_moves
     assert any(not torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))  # the Q loss still trains it
-
-
-TRAINING_MODULES = ("budgets", "config", "lockstep", "onpolicy", "offpolicy", "trainer", "schedule")
-
-
-def test_budgets_config_and_the_loops_do_not_import_each_other_in_a_circle() -> None:
-    graph: dict[str, set[str]] = {}
-    for name in TRAINING_MODULES:
-        tree = ast.parse((ROOT / "harness" / f"{name}.py").read_text())
-        mods = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-        graph[name] = {m.split(".")[1] for m in mods if re.match(r"harness\.\w+$", m)} & set(TRAINING_MODULES)
-
-    def reaches(start: str, node: str, seen: set[str]) -> bool:
-        return any(nxt == start or (nxt not in seen and reaches(start, nxt, seen | {nxt})) for nxt in graph[node])
-
-    assert [m for m in TRAINING_MODULES if reaches(m, m, {m})] == []
-    assert "budgets" not in graph["onpolicy"] and "trainer" not in graph["onpolicy"] | graph["offpolicy"]

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from harness.config.protocol import ProtocolConfig
 from harness.suites import Task, make_suite
 from harness.suites.toy import PointTask
-from harness.training.protocol import ProtocolConfig, evaluate
+from harness.training.protocol import evaluate
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import DataSpec
 

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import torch
 
+from harness.config.protocol import ProtocolConfig
 from harness.config.registry import get_method
 from harness.config.run_config import resolve
 from harness.suites import make_suite
 from harness.suites.base import StepResult, Task
 from harness.training.collect import rollout
-from harness.training.protocol import ProtocolConfig, evaluate
+from harness.training.protocol import evaluate
 from harness.training.trainer import make_trainer
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.encoders import context_features

@@ -12,8 +12,9 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
+from harness.config.protocol import ProtocolConfig
 from harness.suites import SuiteOptions, make_suite, suite_kind
-from harness.training.protocol import ProtocolConfig, eval_metrics, evaluate_splits
+from harness.training.protocol import eval_metrics, evaluate_splits
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import DataSpec
 from reports.labels import score_spec

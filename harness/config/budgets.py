@@ -21,9 +21,9 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from harness.catalog import BUDGETS, unknown
+from harness.config.protocol import ProtocolConfig
+from harness.config.schedule import OffPolicySchedule, OnPolicySchedule
 from harness.suites import ML1_TASKS, TOY_ENVS, SuiteOptions, task_changes
-from harness.training.protocol import ProtocolConfig
-from harness.training.schedule import OffPolicySchedule, OnPolicySchedule
 from metacard.core.config import with_overrides
 
 Budget = Literal["smoke", "small", "paper"]

@@ -16,9 +16,9 @@ from harness.config.budgets import (
     schedule_for,
     suite_options_for,
 )
+from harness.config.protocol import ProtocolConfig
 from harness.config.registry import get_method
 from harness.suites import SuiteOptions, suite_kind, task_changes
-from harness.training.protocol import ProtocolConfig
 from metacard.core.config import check, flatten, json_hash, to_json, with_overrides
 from metacard.core.device import PRECISIONS
 

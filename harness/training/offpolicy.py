@@ -19,9 +19,9 @@ from harness.config.run_config import RunConfig
 from harness.suites.base import TaskSuite
 from harness.training.collect import rollout
 from harness.training.diagnostics import ReplayReturn, log_pi_above_uniform
+from harness.training.iteration_log import IterationLog
 from harness.training.lockstep import Lockstep
 from harness.training.protocol import eval_metrics
-from harness.training.schedule import IterationLog
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.buffers import MultiTaskReplay
 from metacard.core.device import add_stats, autocast, fetch_seed_means, restore_generator

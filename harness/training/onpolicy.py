@@ -26,11 +26,12 @@ import numpy as np
 import torch
 
 from harness.config.run_config import RunConfig
+from harness.config.schedule import OnPolicySchedule
 from harness.suites.base import TaskSuite
 from harness.training.collect import Rollout, rollout
+from harness.training.iteration_log import IterationLog
 from harness.training.lockstep import Lockstep
 from harness.training.protocol import eval_metrics
-from harness.training.schedule import IterationLog, OnPolicySchedule
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.device import fetch_seed_means, restore_generator
 from metacard.core.protocols import OnPolicyAgent, TrialBatch

@@ -10,9 +10,9 @@ from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 from harness.config.registry import get_method
+from harness.training.iteration_log import IterationLog
 from harness.training.offpolicy import OffPolicyTrainer
 from harness.training.onpolicy import OnPolicyTrainer
-from harness.training.schedule import IterationLog
 
 __all__ = ["IterationLog", "Trainer", "make_trainer"]
 

@@ -1,5 +1,5 @@
-"""What the training loops are given and what they report: the off-policy schedule (PEARL §1.5,
-every SAC-family method), the on-policy schedule (RL², variBAD) and one iteration's log.
+"""What the training loops are given: the off-policy schedule (PEARL §1.5, every SAC-family method) and the
+on-policy schedule (RL², variBAD).
 
 Pure data with no harness imports, so the budget tables (`harness.config.budgets`), the run config and
 both loops can all import it without importing each other.
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from harness.training.protocol import EvalResult
 from metacard.core.config import check
 
 
@@ -109,13 +108,3 @@ class OnPolicySchedule:
     def total_grad_steps(self) -> int:
         """PPO Adam steps of the whole run (epochs × minibatches per iteration; variBAD's VAE steps not included)."""
         return self.num_iterations * self.num_epochs * self.num_minibatches
-
-
-@dataclass
-class IterationLog:
-    iteration: int
-    env_steps: int
-    metrics: dict[str, float]
-    """Everything to log at step ``env_steps``: ``train/*``, ``eval/{train,test}/*``, ``time/*``."""
-    evals: dict[str, EvalResult]
-    """Meta-test results by split ("train", "test"), empty when this iteration did not evaluate."""

@@ -25,12 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harness.suites import (  # noqa: E402
-    ML1_TASKS,
-    SuiteOptions,  # noqa: E402
-    make_suite,
-)
-from harness.suites.base import TaskSuite  # noqa: E402
+from harness.suites import ML1_TASKS, make_suite  # noqa: E402
+from harness.suites.base import SuiteOptions, TaskSuite  # noqa: E402
 from metacard.core.config import with_overrides  # noqa: E402
 
 RIDGE = 1e-3

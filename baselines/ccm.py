@@ -5,12 +5,12 @@ Reference: TJU-DRL-LAB/self-supervised-rl@ece9562, RL_with_Environment_Represent
 _take_step / _take_step_exp, `rlkit/core/rl_algorithm.py`); ../shared/reference/algorithms.md §5;
 docs/methods/ccm.md lists every deviation.
 
-PEARL (`baselines.pearl`) plus:
+PEARL (`metacard.core.pearl`: its encoder, policy, Q, V, V̄ and their losses) plus:
 - a contrastive context encoder: InfoNCE over the tasks of the meta-batch between the online
   encoder's z of one context draw and a momentum (Polyak) key encoder's z of a second, independent
   draw of the same task, with CURL's bilinear score zₐᵀ W z_k; preceded by ``pretrain_steps``
   contrastive-only updates (the first calls of ``update``);
-- an exploration agent (a second PEARL SAC on [s, z_prev]) trained on r + r_int, where
+- an exploration agent (`ExplorationSAC`: PEARL's SAC again, on [s, z_prev]) trained on r + r_int, where
   r_int = CE(z_prev) − CE(z_new) is the drop of the contrastive loss that one transition brings;
   it acts for the first ``explore_episodes`` episodes after every ``reset``.
 """
@@ -18,7 +18,7 @@ PEARL (`baselines.pearl`) plus:
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
 
@@ -26,11 +26,24 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from baselines.pearl import PEARLAgent, PEARLConfig
+from metacard.core.acting import SetEncoderAgent, acting_networks
 from metacard.core.config import EncoderConfig, NetConfig, SACConfig, check
 from metacard.core.encoders import context_features
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec
-from metacard.core.sac import bellman_target, soft_update
+from metacard.core.pearl import (
+    NETWORKS,
+    PEARLConfig,
+    actor_step,
+    critic_losses,
+    kl_term,
+    load_sac_state,
+    sac_optimizers,
+    sac_state,
+    soft_value_networks,
+    twin_q_loss,
+)
+from metacard.core.routing import parameters, routed_step
+from metacard.core.sac import soft_update
 from metacard.core.seeds import randint
 from metacard.core.types import TrainBatch, TransitionBatch
 
@@ -133,39 +146,52 @@ class IntrinsicReward:
     r_int: Tensor  # [K, T*B, 1] CE(z_prev) − CE(z_new) against the key encoder's z of every task
 
 
-C = TypeVar("C", bound="CCMAgent")
+M = TypeVar("M", bound=nn.Module)
 
 
-class CCMAgent(PEARLAgent):
+class ExplorationSAC:
+    """CCM's exploration agent (official qf1_exp, qf2_exp, vf_exp, policy_exp): PEARL's SAC on [s, z_prev],
+    reading z from CCM's encoder and never training it; it draws from CCM's training streams."""
+
+    def __init__(self, cfg: CCMConfig, obs_dim: int, act_dim: int, on_device: Callable[[M], M]) -> None:
+        self.cfg = cfg
+        # built as a PEARL agent is: its q(z | c) is drawn and dropped (z is CCM's), which keeps the initial
+        # weights of every network built after it, and so the numbers of every CCM run
+        _, policy = acting_networks(cfg.encoder, cfg.net.hidden, obs_dim, act_dim)
+        self.policy = on_device(policy)
+        self.qf, self.vf, self.target_vf, self.temperature = soft_value_networks(obs_dim, act_dim, cfg, on_device)
+        self.build_optimizers()
+
+    def networks(self) -> dict[str, nn.Module]:
+        return {n: getattr(self, n) for n in NETWORKS if n != "encoder"}
+
+    def build_optimizers(self) -> None:
+        self.optimizers = sac_optimizers(self.networks(), self.cfg)
+
+
+class CCMAgent(SetEncoderAgent):
     def __init__(self, cfg: CCMConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
-        super().__init__(cfg, obs_dim, act_dim, generator)
-        self.cfg: CCMConfig = cfg
-        self.data_spec = cfg.data.spec(num_context_draws=2)  # CCM's positive pairs
+        self.cfg = cfg
+        # PEARL's networks, the key encoder, W, then the exploration agent (this order fixes every initial weight)
+        spec = cfg.data.spec(num_context_draws=2)  # CCM's positive pairs
+        self.init_acting(cfg.encoder, spec, cfg.net.hidden, obs_dim, act_dim, generator)
+        self.qf, self.vf, self.target_vf, self.temperature = soft_value_networks(obs_dim, act_dim, cfg, self.on_device)
         self.key_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.score = self.on_device(BilinearScore(cfg.encoder.latent_dim))
-        # The exploration agent is PEARL's SAC again (official: qf1_exp, qf2_exp, vf_exp, policy_exp),
-        # reading z from our encoder and never training it; it shares our training streams.
-        self.explorer = PEARLAgent(cfg, obs_dim, act_dim, generator)
-        self.explorer.encoder = self.encoder
+        self.explorer = ExplorationSAC(cfg, obs_dim, act_dim, self.on_device)
         self.build_optimizers()
         self.num_updates = 0  # every seed steps together: one count for all
 
     # ---- the seed axis --------------------------------------------------------------------------
     def networks(self) -> dict[str, nn.Module]:
-        """PEARL's, the key encoder, W and the explorer's own networks (``explorer.*``; its encoder is ours)."""
-        explorer = {f"explorer.{n}": m for n, m in self.explorer.networks().items() if n != "encoder"}
-        return {**super().networks(), "key_encoder": self.key_encoder, "score": self.score, **explorer}
+        """PEARL's, the key encoder, W and the explorer's own networks (``explorer.*``; its z is ours)."""
+        own = {n: getattr(self, n) for n in (*NETWORKS, "key_encoder", "score")}
+        return {**own, **{f"explorer.{n}": m for n, m in self.explorer.networks().items()}}
 
     def build_optimizers(self) -> None:
-        super().build_optimizers()
-        self.optimizers["score"] = torch.optim.Adam(self.score.parameters(), lr=self.cfg.net.lr)
+        score = torch.optim.Adam(self.score.parameters(), lr=self.cfg.net.lr)
+        self.optimizers = {**sac_optimizers(self.networks(), self.cfg), "score": score}
         self.explorer.build_optimizers()
-        del self.explorer.optimizers["encoder"]  # ours, trained by our losses only
-
-    def merge_seeds(self: C, others: list[C]) -> C:
-        merged = super().merge_seeds(others)
-        merged.explorer.generators = merged.generators  # every seed's explorer draws from its agent's stream
-        return merged
 
     # ---- acting: the exploration policy for the first explore_episodes episodes ----------------
     def reset(self, num_envs: int, generator: torch.Generator | Sequence[torch.Generator]) -> None:
@@ -289,13 +315,9 @@ class CCMAgent(PEARLAgent):
 
     def exploration_q_loss(self, batch: TrainBatch, ir: IntrinsicReward) -> Tensor:
         """Σ_j mean((Q_exp,j(s, a, z_prev) − y)²) per seed [K], y = scale·(r + λ r_int) + (1 − d)·γ·V̄_exp(s', z_new)."""
-        sac, ex, rl = self.cfg.sac, self.explorer, batch.rl.flat()
-        q_pred = ex.qf(torch.cat([rl.obs, rl.act, ir.z_prev], -1))  # [K, 2, T*B, 1]
-        with torch.no_grad():
-            v_next = ex.target_vf(torch.cat([rl.next_obs, ir.z_new], -1))
-            r_explore = rl.rew + self.cfg.intrinsic_weight * ir.r_int
-            y = bellman_target(r_explore, rl.terminated, v_next, sac.reward_scale, sac.discount)
-        return (q_pred - y.unsqueeze(-3)).pow(2).mean(dim=(-2, -1)).sum(-1)
+        ex, rl = self.explorer, batch.rl.flat()
+        r_explore = rl.rew + self.cfg.intrinsic_weight * ir.r_int  # r_int carries no gradient
+        return twin_q_loss(ex.qf, ex.target_vf, rl, r_explore, ir.z_prev, ir.z_new, self.cfg.sac)[0]
 
     # ---- one gradient step ----------------------------------------------------------------------
     def update(self, batch: TrainBatch) -> dict[str, Tensor | float]:
@@ -305,19 +327,21 @@ class CCMAgent(PEARLAgent):
         keys = self.keys(batch)
         ir = self.intrinsic_reward(batch, keys)  # with the parameters every other loss of this step sees
         # exploitation agent: PEARL's step, the encoder also trained by the contrastive loss
-        critic, z = self.critic_losses(batch)
+        critic, z = critic_losses(self, batch)
         con = self.contrastive_losses(z[:, :: self.data_spec.batch_size], keys)  # one z per task, as critic's
+        opt, sac = self.optimizers, self.cfg.sac
         if self.cfg.contrastive_updates == "always":
-            self._step(("encoder", "qf", "score"), critic.q + critic.kl + con.nce)
+            loss, trained = critic.q + critic.kl + con.nce, ("encoder", "qf", "score")
         else:  # released code: after pre-training InfoNCE is only computed (logged), W stays fixed
-            self._step(("encoder", "qf"), critic.q + critic.kl)
+            loss, trained = critic.q + critic.kl, ("encoder", "qf")
+        routed_step([opt[n] for n in trained], [(loss, parameters(*(getattr(self, n) for n in trained)))])
         soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
         obs = batch.rl.flat().obs
-        actor = self.actor_step(obs, z.detach())
+        actor = actor_step(self, obs, z.detach(), sac, self.generators)
         # exploration agent: PEARL's SAC on [s, z_prev] with reward r + λ r_int
         q_exp = self.exploration_q_loss(batch, ir)
-        self.explorer._step(("qf",), q_exp)
-        actor_exp = self.explorer.actor_step(obs, ir.z_prev)
+        routed_step([self.explorer.optimizers["qf"]], [(q_exp, self.explorer.qf.parameters())])
+        actor_exp = actor_step(self.explorer, obs, ir.z_prev, sac, self.generators)
         stats = {
             "loss/q": critic.q,
             "loss/kl": critic.kl,
@@ -343,12 +367,9 @@ class CCMAgent(PEARLAgent):
         """Contrastive-only update (official `_pre_take_step`): InfoNCE, plus kl_weight/10 · KL with the bottleneck."""
         belief, z_task = self.encode(batch.context)
         con = self.contrastive_losses(z_task, self.keys(batch))
-        kl = (
-            self.cfg.encoder.kl_weight / 10 * belief.kl_to_standard_normal().sum(-1)
-            if self.cfg.encoder.information_bottleneck
-            else torch.zeros(self.num_seeds, device=self.device)
-        )
-        self._step(("encoder", "score"), con.nce + kl)
+        kl = kl_term(belief, self.cfg.encoder, self.cfg.encoder.kl_weight / 10)
+        opt = self.optimizers
+        routed_step([opt["encoder"], opt["score"]], [(con.nce + kl, parameters(self.encoder, self.score))])
         soft_update(self.key_encoder, self.encoder, self.cfg.key_encoder_tau)
         return {
             "loss/contrastive": con.nce.detach(),
@@ -359,17 +380,20 @@ class CCMAgent(PEARLAgent):
 
     # ---- checkpointing --------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()  # our networks(), the key encoder and W included
-        state["nets"] = {n: s for n, s in state["nets"].items() if not n.startswith("explorer.")}  # in its own state
-        explorer = self.explorer.state_dict()
-        del explorer["nets"]["encoder"]  # ours
-        return {**state, "explorer": explorer, "num_updates": self.num_updates}
+        own = {n: m for n, m in self.networks().items() if not n.startswith("explorer.")}
+        explorer = sac_state(self.explorer.networks(), self.explorer.optimizers, self.generators)
+        return {
+            **sac_state(own, self.optimizers, self.generators),
+            "explorer": explorer,
+            "num_updates": self.num_updates,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         state = dict(state)
-        self.explorer.load_state_dict(state.pop("explorer"))
+        explorer = state.pop("explorer")
+        load_sac_state(self.explorer.networks(), self.explorer.optimizers, self.generators, explorer)
         self.num_updates = int(state.pop("num_updates"))
-        super().load_state_dict(state)
+        load_sac_state(self.networks(), self.optimizers, self.generators, state)
 
 
 PRETRAIN_STEPS = {"smoke": 5, "small": 1000, "paper": 80_000}

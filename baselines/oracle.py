@@ -9,9 +9,8 @@ task's parameters are appended to the observation (docs/methods/sac.md).
 
 from __future__ import annotations
 
-from baselines.pearl import PEARLAgent
-from baselines.sac import MemorylessConfig
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec
+from metacard.core.pearl import MemorylessConfig, PEARLAgent
 
 METHOD = MethodSpec(
     name="oracle",

@@ -6,7 +6,7 @@ the representation space only* -- they train the context encoder -- while the po
 evaluated by an ordinary SAC critic. (MetaCARD also puts ψᵀw into the policy's critic; that is
 the difference.) Every choice below is ours and is documented in docs/methods/sfc.md.
 
-PEARL (`baselines.pearl`) plus:
+PEARL (`metacard.core.pearl`: its encoder, policy, Q, V, V̄ and their losses) plus:
 - features φ(s, a, s') ∈ R^D and reward weights w(z) ∈ R^D with r ≈ φᵀw (reward regression L_r);
 - successor features ψ(s, a, z) ∈ R^D with a Polyak target ψ̄, TD-trained with φ as the cumulant (L_ψ);
 - the encoder learns from β_r L_r + β_ψ L_ψ (summed over the batch's transitions) + the KL; PEARL's
@@ -18,14 +18,26 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from baselines.pearl import PEARLAgent, PEARLConfig
+from metacard.core.acting import SetEncoderAgent
 from metacard.core.config import check
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, next_obs_for_dynamics
 from metacard.core.nets import MLP
+from metacard.core.pearl import (
+    NETWORKS,
+    PEARLConfig,
+    actor_step,
+    critic_losses,
+    load_sac_state,
+    sac_optimizers,
+    sac_state,
+    soft_value_networks,
+)
+from metacard.core.routing import parameters, routed_step
 from metacard.core.sac import bellman_target, soft_update
 from metacard.core.types import TrainBatch
 
@@ -82,10 +94,12 @@ def sf_td_loss(psi: Tensor, target: Tensor) -> Tensor:
     return (psi - target).pow(2).mean((-2, -1))
 
 
-class SFCAgent(PEARLAgent):
+class SFCAgent(SetEncoderAgent):
     def __init__(self, cfg: SFCConfig, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
-        super().__init__(cfg, obs_dim, act_dim, generator)
-        self.cfg: SFCConfig = cfg
+        self.cfg = cfg
+        # PEARL's networks, then the successor-feature ones (this order fixes every network's initial weights)
+        self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
+        self.qf, self.vf, self.target_vf, self.temperature = soft_value_networks(obs_dim, act_dim, cfg, self.on_device)
         z, h, d = cfg.encoder.latent_dim, cfg.net.hidden, cfg.feature_dim
         # φ and w meet in a product: rlkit's ±3e-3 last layers would start both at the saddle φᵀw ≈ 0
         product_init = 1.0 / math.sqrt(h[-1])
@@ -96,12 +110,12 @@ class SFCAgent(PEARLAgent):
         self.build_optimizers()
 
     def networks(self) -> dict[str, nn.Module]:
-        return {**super().networks(), **{n: getattr(self, n) for n in (*SF_NETS, "target_psi")}}
+        return {n: getattr(self, n) for n in (*NETWORKS, *SF_NETS, "target_psi")}
 
     def build_optimizers(self) -> None:
-        super().build_optimizers()
         lr = self.cfg.net.lr
-        self.optimizers.update({n: torch.optim.Adam(getattr(self, n).parameters(), lr=lr) for n in SF_NETS})
+        sf = {n: torch.optim.Adam(getattr(self, n).parameters(), lr=lr) for n in SF_NETS}
+        self.optimizers = {**sac_optimizers(self.networks(), self.cfg), **sf}
 
     def feature_losses(self, batch: TrainBatch, z: Tensor, q_loss: Tensor, kl: Tensor) -> SFCFeatureLosses:
         """L_r, L_ψ and the encoder loss [K], on the z per RL transition [K, T*B, Z] that PEARL's critic used."""
@@ -125,12 +139,19 @@ class SFCAgent(PEARLAgent):
     def update(self, batch: TrainBatch) -> dict[str, Tensor]:
         # PEARL's step with the encoder's loss replaced: one z for every loss; the encoder, Q, φ,
         # w and ψ step together, each on its own loss; then PEARL's V, target-V, policy (and temperature) steps.
-        critic, z = self.critic_losses(batch)
+        critic, z = critic_losses(self, batch)
         feat = self.feature_losses(batch, z, critic.q, critic.kl)
         # critic.q reaches only Q, L_r only φ and w, L_ψ only ψ; the encoder gets feat.encoder alone
-        self._step_routes({("qf", *SF_NETS): critic.q + feat.r + feat.psi, ("encoder",): feat.encoder})
+        opt = self.optimizers
+        routed_step(
+            [opt[n] for n in ("qf", *SF_NETS, "encoder")],
+            [
+                (critic.q + feat.r + feat.psi, parameters(self.qf, self.phi, self.w, self.psi)),
+                (feat.encoder, parameters(self.encoder)),
+            ],
+        )
         soft_update(self.target_psi, self.psi, self.cfg.sac.tau)
-        actor = self.actor_step(batch.rl.flat().obs, z.detach())
+        actor = actor_step(self, batch.rl.flat().obs, z.detach(), self.cfg.sac, self.generators)
         stats = {
             "loss/r": feat.r,
             "loss/sf": feat.psi,
@@ -146,16 +167,11 @@ class SFCAgent(PEARLAgent):
         }
         return {k: v.detach() for k, v in stats.items()}  # on the device, as PEARL's
 
-    def _step_routes(self, routes: dict[tuple[str, ...], Tensor]) -> None:
-        """Backward each per-seed loss [K] into its networks only (gradients accumulate per network), then step
-        them all; each loss is summed over seeds, which gives every seed its own gradient."""
-        names = [n for group in routes for n in group]
-        for n in names:
-            self.optimizers[n].zero_grad()
-        for group, loss in routes.items():
-            loss.sum().backward(inputs=[p for n in group for p in getattr(self, n).parameters()], retain_graph=True)
-        for n in names:
-            self.optimizers[n].step()
+    def state_dict(self) -> dict[str, Any]:
+        return sac_state(self.networks(), self.optimizers, self.generators)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_sac_state(self.networks(), self.optimizers, self.generators, state)
 
 
 METHOD = MethodSpec(

@@ -78,8 +78,9 @@ def M(name: str, path: str, old: str, new: str, what: str, *likely: str, **kw: o
 
 SAC = "metacard/core/sac.py"
 NETS = "metacard/core/nets.py"
+ROUTING = "metacard/core/routing.py"
 AGENT = "metacard/agent.py"
-PEARL = "baselines/pearl.py"
+PEARL = "metacard/core/pearl.py"
 SFC = "baselines/sfc.py"
 CCM = "baselines/ccm.py"
 PPO = "baselines/ppo.py"
@@ -155,8 +156,8 @@ METACARD_LOSS_INPUTS = (
     M(
         "card-psi-hat-zero",
         AGENT,
-        "card_r, card_psi = l_r, psi_error(psi, psi_hat)",
-        "card_r, card_psi = l_r, psi_error(psi, torch.zeros_like(psi_hat))",
+        "card_loss(l_r, psi, psi_hat, cfg.card_form",
+        "card_loss(l_r, psi, torch.zeros_like(psi_hat), cfg.card_form",
         "ψ̂ zeroed inside L_CARD (Eq. 14)",
         LOSS_INPUTS,
     ),
@@ -245,6 +246,22 @@ SAC_FAMILY = (
         SAC_CORE,
     ),
     M(
+        "routed-step-keeps-old-gradients",
+        ROUTING,
+        "optimizer.zero_grad(set_to_none=True)",
+        "pass",
+        "a routed step adds the previous step's gradients to its own",
+        SAC_CORE,
+    ),
+    M(
+        "routed-step-reaches-every-parameter",
+        ROUTING,
+        "loss.sum().backward(inputs=trained, retain_graph=True)",
+        "loss.sum().backward(retain_graph=True)",
+        "each loss of a routed step trains every network it touches, not only its own",
+        SAC_CORE,
+    ),
+    M(
         "metacard-online-psi-bootstrap",
         AGENT,
         "psi_next = critic.target_psi(rl.next_obs, pi_next.action, z_bar)",
@@ -269,51 +286,43 @@ SAC_FAMILY = (
         SAC_CORE,
     ),
     M(
-        "metacard-target-entropy-positive",
-        AGENT,
-        "target_entropy = -float(act_dim) if",
-        "target_entropy = float(act_dim) if",
-        "MetaCARD's default entropy target +|A| instead of −|A|",
-        SAC_CORE,
-    ),
-    M(
         "pearl-online-v-bootstrap",
         PEARL,
-        "v_next = self.target_vf(torch.cat([rl.next_obs, z], -1))",
-        "v_next = self.vf(torch.cat([rl.next_obs, z], -1))",
+        "twin_q_loss(agent.qf, agent.target_vf, rl,",
+        "twin_q_loss(agent.qf, agent.vf, rl,",
         "PEARL's Q target bootstraps from the online V instead of V̄ (also SFC, CCM, sac, oracle)",
         SAC_CORE,
     ),
     M(
         "pearl-polyak-reversed",
         PEARL,
-        "soft_update(self.target_vf, self.vf, self.cfg.sac.tau)",
-        "soft_update(self.vf, self.target_vf, self.cfg.sac.tau)",
+        "soft_update(nets.target_vf, nets.vf, sac.tau)",
+        "soft_update(nets.vf, nets.target_vf, sac.tau)",
         "V is averaged towards V̄ instead of V̄ towards V",
         SAC_CORE,
     ),
     M(
         "pearl-value-target-entropy-sign",
         PEARL,
-        "(q_new - alpha * pi.log_prob).detach()",
-        "(q_new + alpha * pi.log_prob).detach()",
+        "(q_new - temperature * pi.log_prob).detach()",
+        "(q_new + temperature * pi.log_prob).detach()",
         "SAC v1's value target min Q + α log π instead of min Q − α log π",
         SAC_CORE,
     ),
     M(
         "pearl-actor-action-detached",
         PEARL,
-        "self.qf(torch.cat([obs, pi.action, z_bar], -1))",
-        "self.qf(torch.cat([obs, pi.action.detach(), z_bar], -1))",
+        "nets.qf(torch.cat([obs, pi.action, z_bar], -1))",
+        "nets.qf(torch.cat([obs, pi.action.detach(), z_bar], -1))",
         "the actor's Q at a detached ã: the policy gets no ∂Q/∂ã",
         SAC_CORE,
     ),
     M(
-        "pearl-target-entropy-positive",
-        PEARL,
+        "target-entropy-positive",
+        SAC,
         "target_entropy = -float(act_dim) if",
         "target_entropy = float(act_dim) if",
-        "the SAC family's default entropy target +|A| instead of −|A|",
+        "the SAC family's default entropy target +|A| instead of −|A| (every method, MetaCARD included)",
         SAC_CORE,
     ),
     M(
@@ -335,8 +344,8 @@ SAC_FAMILY = (
     M(
         "ccm-explorer-online-v-bootstrap",
         CCM,
-        "v_next = ex.target_vf(torch.cat([rl.next_obs, ir.z_new], -1))",
-        "v_next = ex.vf(torch.cat([rl.next_obs, ir.z_new], -1))",
+        "twin_q_loss(ex.qf, ex.target_vf, rl,",
+        "twin_q_loss(ex.qf, ex.vf, rl,",
         "CCM's exploration Q target bootstraps from the online V_exp",
         SAC_CORE,
     ),

@@ -20,24 +20,23 @@ from metacard.config import BETA_MAX, MetaCARDConfig
 from metacard.core.acting import SetEncoderAgent
 from metacard.core.device import restore_generators
 from metacard.core.method import SAC_FAMILY_BUDGETS, MethodSpec, TaskChanges
-from metacard.core.sac import Temperature, repeat_per_task, soft_update
+from metacard.core.routing import routed_step
+from metacard.core.sac import policy_loss, repeat_per_task, sac_temperature, soft_update
 from metacard.core.types import TrainBatch
 from metacard.critic import ContextAwareCritic
 from metacard.losses import (
-    actor_loss,
     auxiliary_loss,
+    card_loss,
     critic_loss,
     csf_target,
     dynamics_loss,
     encoder_loss,
     min_q,
-    psi_error,
     q_target,
     q_values,
     reduce_kl,
     reward_loss,
     reward_q_target,
-    scale_free_card_terms,
 )
 
 GRAD_TERMS = ("log_p_q", "kl", "card_r", "card_psi")
@@ -71,9 +70,7 @@ class MetaCARDAgent(SetEncoderAgent):
         self.init_acting(cfg.encoder, cfg.data.spec(), cfg.net.hidden, obs_dim, act_dim, generator)
         z, h = cfg.encoder.latent_dim, cfg.net.hidden
         self.critic = self.on_device(ContextAwareCritic(obs_dim, act_dim, z, cfg.feature_dim, h, cfg.phi_uses_z))
-        sac = cfg.sac
-        target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
-        self._temperature = self.on_device(Temperature(sac.init_temperature, sac.learn_temperature, target_entropy))
+        self._temperature = self.on_device(sac_temperature(cfg.sac, act_dim))
         self.build_optimizers()
         self.num_updates = 0  # drives `diagnostics_every`
         # the last measured [K, len(GRAD_TERMS)], held between measurements
@@ -143,12 +140,12 @@ class MetaCARDAgent(SetEncoderAgent):
         l_dyn = dynamics_loss(l_r, l_aux, cfg.lam)
 
         # Eq. 10: the CSF target, a' ~ π(s', z̄), target ψ̄; no gradient reaches anything
-        alpha = self._temperature.weight  # [K, 1, 1]
+        temperature = self._temperature.weight  # α_SAC [K, 1, 1] (not the α of Eq. 15)
         with torch.no_grad():
             pi_next = self.policy(torch.cat([rl.next_obs, z_bar], -1), generators=self.generators)
             psi_next = critic.target_psi(rl.next_obs, pi_next.action, z_bar)  # [K, 2, T*B, D]
             psi_hat = csf_target(phi_next.detach(), rl.terminated, psi_next, w_bar, sac.discount)
-            soft = (1.0 - rl.terminated) * sac.discount * alpha * pi_next.log_prob if cfg.entropy_backup else None
+            soft = (1.0 - rl.terminated) * sac.discount * temperature * pi_next.log_prob if cfg.entropy_backup else None
             y = q_target(psi_hat, w_bar, soft)  # [K, T*B, 1]
             y_r = reward_q_target(sac.reward_scale * rl.rew, rl.terminated, psi_next, w_bar, sac.discount)
 
@@ -160,23 +157,19 @@ class MetaCARDAgent(SetEncoderAgent):
         # default ("reward") scores Q against the observed reward, as PEARL's log p(Q) does
         l_q = critic_loss(q_pred, y_r) if cfg.encoder_critic_target == "reward" else l_critic
         # Eq. 14
-        if cfg.card_form == "paper":
-            card_r, card_psi = l_r, psi_error(psi, psi_hat)
-        else:
-            card_r, card_psi = scale_free_card_terms(l_r, psi, psi_hat, w_bar, sac.reward_scale)
-        l_card = card_r + card_psi
+        l_card = card_loss(l_r, psi, psi_hat, cfg.card_form, w_bar, sac.reward_scale)
 
         # Eqs. 12–13: the actor sees z̄ and Q = min_j ψ_j(s, ã, z̄)ᵀ w(z̄)
         pi = self.policy(torch.cat([rl.obs, z_bar], -1), generators=self.generators)
         q_new = min_q(critic.psi(rl.obs, pi.action, z_bar), w_bar)
-        l_actor = actor_loss(pi, q_new, alpha, sac.policy_mean_reg, sac.policy_std_reg)
+        l_actor = policy_loss(pi, q_new, temperature, sac.policy_mean_reg, sac.policy_std_reg)  # Eq. 13
         l_temp = self._temperature.loss(pi.log_prob)
 
         # Eq. 15
         bottleneck = cfg.encoder.information_bottleneck
         kl_per_task = belief.kl_to_standard_normal() if bottleneck else z_task.new_zeros(z_task.shape[:-1])  # [K, T]
         kl = cfg.encoder.kl_weight * reduce_kl(kl_per_task, cfg.kl_reduction)
-        l_enc = encoder_loss(l_q, kl_per_task, l_card, cfg.encoder.kl_weight, cfg.beta, cfg.kl_reduction)
+        l_enc = encoder_loss(l_q, kl_per_task, l_card.total, cfg.encoder.kl_weight, cfg.beta, cfg.kl_reduction)
         stats = {**(belief.diagnostics() if bottleneck else {}), **_psi_error_split(psi.detach(), psi_hat, w_bar)}
         return MetaCARDLosses(
             r=l_r,
@@ -185,9 +178,9 @@ class MetaCARDAgent(SetEncoderAgent):
             critic=l_critic,
             actor=l_actor,
             temperature=l_temp,
-            card=l_card,
-            card_r=card_r,
-            card_psi=card_psi,
+            card=l_card.total,
+            card_r=l_card.r,
+            card_psi=l_card.psi,
             kl=kl,
             encoder=l_enc,
             log_p_q=l_q,
@@ -212,15 +205,23 @@ class MetaCARDAgent(SetEncoderAgent):
         """One gradient step, Algorithm 1 lines 9–14. Every loss is computed on the same z and the
         same parameters, each is back-propagated into its own networks only, then all step."""
         losses = self.losses(batch)  # line 9: z ~ g_η(z | c), and every loss below on it
-        self.optimizer.zero_grad(set_to_none=True)
-        self._backward(losses.dynamics, "phi", "w", "forward", "inverse")  # lines 10–11 (w: ∇L_r only)
-        self._backward(losses.critic, "psi")  # line 12
-        self._backward(losses.actor + losses.temperature, "policy", "temperature")  # line 13 (disjoint)
-        self._backward(losses.encoder, "encoder")  # line 14
         every = self.cfg.diagnostics_every
         if every and self.num_updates % every == 0:  # before the step: the graph holds pre-step parameters
             self.encoder_grad_norms = self._encoder_grad_norms(losses)
-        self.optimizer.step()
+        groups = self.param_groups()
+
+        def params(*names: str) -> list[nn.Parameter]:  # absent groups (f and h without φ(s, z)) are skipped
+            return [p for n in names if n in groups for p in groups[n]]
+
+        routed_step(
+            [self.optimizer],
+            [
+                (losses.dynamics, params("phi", "w", "forward", "inverse")),  # lines 10–11 (w: ∇L_r only)
+                (losses.critic, params("psi")),  # line 12
+                (losses.actor + losses.temperature, params("policy", "temperature")),  # line 13 (disjoint)
+                (losses.encoder, params("encoder")),  # line 14
+            ],
+        )
         soft_update(self.critic.psi_target, self.critic.psi_net, self.cfg.sac.tau)  # footnote 1
         self.num_updates += 1
         named = {
@@ -263,14 +264,6 @@ class MetaCARDAgent(SetEncoderAgent):
             squares = [g.pow(2).flatten(1).sum(-1) for g in grads if g is not None]  # [K] each
             norms.append(torch.stack(squares).sum(0).sqrt())
         return torch.stack(norms, dim=-1).detach()
-
-    def _backward(self, loss: Tensor, *names: str) -> None:
-        """Accumulate ∇loss into the named groups only (absent ones, f and h without φ(s, z), are skipped);
-        ``loss`` is per seed [K], and its sum gives each seed its own gradient."""
-        groups = self.param_groups()
-        params = [p for n in names if n in groups for p in groups[n] if p.requires_grad]
-        if loss.requires_grad and params:
-            loss.sum().backward(inputs=params, retain_graph=True)  # the four losses share one graph
 
     def state_dict(self) -> dict[str, Any]:
         nets = {n: getattr(self, n).state_dict() for n in ("encoder", "policy", "critic")}

@@ -4,6 +4,10 @@ Shapes: B transitions (T*B flattened in the agent), H critic heads, D = feature_
 A = action dim. Expectations over the replay batch are means over B; vector errors
 |x| are L1 norms over the last axis; per-head losses are summed over the heads.
 
+The actor's loss (Eq. 13) is SAC's, `metacard.core.sac.policy_loss`: E[α_SAC log π(ã|s, z̄) − Q(s, ã, z̄)],
+the KL of Eq. 13 up to log Z, plus rlkit's regularisers. ``alpha`` below is always the α of Eq. 15, the
+weight of the KL term; the actor's entropy weight is the SAC temperature α_SAC (``temperature``).
+
 Every function is rank-polymorphic in a leading seed axis K (`metacard.core.seeds`): it reduces
 over negative dims only, so [H, B, D]-style inputs give a scalar and [K, H, B, D]-style inputs
 give one value per seed [K]. Shapes below are written without the optional (K,).
@@ -12,12 +16,10 @@ give one value per seed [K]. Shapes below are written without the optional (K,).
 from __future__ import annotations
 
 import functools
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
-
-from metacard.core.nets import PolicyOutput
-from metacard.core.sac import policy_loss
 
 
 # Eq. 5
@@ -75,12 +77,6 @@ def critic_loss(q_pred: Tensor, y: Tensor) -> Tensor:
     return 0.5 * (q_pred - y.unsqueeze(-3)).pow(2).mean(dim=(-2, -1)).sum(-1)
 
 
-# Eq. 13
-def actor_loss(pi: PolicyOutput, q_new: Tensor, temperature: Tensor | float, mean_reg: float, std_reg: float) -> Tensor:
-    """L_actor = E[α log π(ã|s, z̄) − Q(s, ã, z̄)] (the KL of Eq. 13 up to log Z), plus rlkit's regularisers."""
-    return policy_loss(pi, q_new, temperature, mean_reg, std_reg)
-
-
 # Eq. 14 (ψ term, as written)
 def psi_error(psi: Tensor, psi_hat: Tensor) -> Tensor:
     """Σ_j E[|ψ_j(s, a, z) − ψ̂(s, a, z̄)|₁]; psi [H, B, D], psi_hat [B, D] (no gradient)."""
@@ -93,10 +89,33 @@ def psi_error_along_w(psi: Tensor, psi_hat: Tensor, w_bar: Tensor) -> Tensor:
     return ((psi - psi_hat.unsqueeze(-3)) * w_bar.unsqueeze(-3)).sum(-1).abs().mean(-1).sum(-1)
 
 
+class CARDLoss(NamedTuple):
+    """L_CARD of Eq. 14 and its two terms (one value per seed [K])."""
+
+    total: Tensor  # r + psi
+    r: Tensor  # the reward term: L_r ("paper") or L_r / c² ("scale_free")
+    psi: Tensor  # the ψ term: Σ_j E|ψ_j − ψ̂|₁ ("paper") or Σ_j E|(ψ_j − ψ̂)ᵀ w(z̄)| / c ("scale_free")
+
+
 # Eq. 14
-def card_loss(l_r: Tensor, psi: Tensor, psi_hat: Tensor) -> Tensor:
-    """L_CARD = L_r + Σ_j E[|ψ_j(s, a, z) − ψ̂(s, a, z̄)|₁]; psi [H, B, D], psi_hat [B, D] (no gradient)."""
-    return l_r + psi_error(psi, psi_hat)
+def card_loss(
+    l_r: Tensor,
+    psi: Tensor,
+    psi_hat: Tensor,
+    form: Literal["paper", "scale_free"] = "paper",
+    w_bar: Tensor | None = None,
+    reward_scale: float = 1.0,
+) -> CARDLoss:
+    """L_CARD = L_r + Σ_j E[|ψ_j(s, a, z) − ψ̂(s, a, z̄)|₁] as written (``form="paper"``), or its scale-free
+    reading (``"scale_free"``, `scale_free_card_terms`, which needs w_bar and c); psi [H, B, D], psi_hat and
+    w_bar [B, D] (no gradient)."""
+    if form == "paper":
+        r, psi_term = l_r, psi_error(psi, psi_hat)
+    elif form == "scale_free" and w_bar is not None:
+        r, psi_term = scale_free_card_terms(l_r, psi, psi_hat, w_bar, reward_scale)
+    else:
+        raise ValueError(f"card_form must be 'paper' or 'scale_free' (with w_bar), got {form!r}")
+    return CARDLoss(r + psi_term, r, psi_term)
 
 
 # Eq. 14, scale-free reading (docs/methods/metacard.md, `card_form`)

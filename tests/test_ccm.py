@@ -22,52 +22,23 @@ from harness.config.registry import get_method
 from harness.config.run_config import resolve
 from metacard.core.device import autocast
 from metacard.core.encoders import context_features
-from metacard.core.seeding import seed_torch_init
-from metacard.core.types import TrainBatch
-from tests.device_checks import default_device_meta
-from tests.test_pearl import (
-    _batch,
+from metacard.core.pearl import actor_losses, critic_losses
+from tests.device_checks import (
     assert_bf16_update_close_to_fp32,
     assert_networks_placed_on_the_device,
     assert_update_names_every_device,
     assert_update_reads_nothing_back,
+    default_device_meta,
 )
+from tests.helpers import attr, ccm_agent, random_transitions, reached, train_batch
 
 OWN = ("encoder", "key_encoder", "score", "policy", "qf", "vf", "target_vf")
 EXPLORER = ("policy", "qf", "vf", "target_vf")
-
-
-def _agent(overrides: dict | None = None):
-    cfg = resolve("ccm", "point-robot", budget="smoke", overrides={"algo.pretrain_steps": 0, **(overrides or {})})
-    seed_torch_init(0)
-    return get_method("ccm").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
-
-
-def _train_batch(agent, seed: int = 0) -> TrainBatch:
-    spec = agent.data_spec
-    t = spec.meta_batch
-    one_seed = TrainBatch(
-        torch.arange(t),
-        _batch(t, spec.context_size, 2, 2, seed=seed),
-        _batch(t, spec.batch_size, 2, 2, seed=seed + 1),
-        _batch(t, spec.context_size, 2, 2, seed=seed + 2),
-    )
-    return TrainBatch.stack([one_seed])  # the seed axis, K = 1
+MODULES = (*OWN, *(f"explorer.{n}" for n in EXPLORER))
 
 
 def _modules(agent) -> dict[str, torch.nn.Module]:
-    mods = {n: getattr(agent, n) for n in OWN}
-    mods.update({f"explorer.{n}": getattr(agent.explorer, n) for n in EXPLORER})
-    return mods
-
-
-def _reached(agent, loss: torch.Tensor) -> set[str]:
-    mods = _modules(agent)
-    for m in mods.values():
-        for p in m.parameters():
-            p.grad = None
-    loss.backward(retain_graph=True)
-    return {n for n, m in mods.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())}
+    return {n: attr(agent, n) for n in MODULES}
 
 
 def _snapshot(agent) -> dict[str, list[torch.Tensor]]:
@@ -128,8 +99,8 @@ def test_information_gain_is_the_drop_in_cross_entropy_by_hand() -> None:
 
 
 def test_agent_contrastive_loss_is_ten_times_info_nce_against_the_key_encoder() -> None:
-    agent = _agent()
-    batch = _train_batch(agent)
+    agent = ccm_agent()
+    batch = train_batch(agent)
     z = agent.encode(batch.context)[1]  # [1, T, Z]
     keys = agent.key_encoder.infer(context_features(batch.context_extra, True)).mean
     expected = 10.0 * F.cross_entropy(z[0] @ agent.score.weight[0] @ keys[0].T, torch.arange(z.shape[1]))
@@ -143,7 +114,7 @@ def test_agent_contrastive_loss_is_ten_times_info_nce_against_the_key_encoder() 
 def test_prefix_latents_equal_the_encoder_posterior_of_the_prefix_with_and_without_the_new_row(
     bottleneck: bool,
 ) -> None:
-    agent = _agent({"algo.encoder.information_bottleneck": bottleneck})
+    agent = ccm_agent({"algo.encoder.information_bottleneck": bottleneck})
     ctx, new = torch.randn(1, 2, 5, 7), torch.randn(1, 2, 3, 7)  # one seed; point robot rows (s, a, r, s')
     k = torch.tensor([[[0, 2, 5], [1, 4, 3]]])
     z_prev, z_new = agent.prefix_latents(ctx, new, k)
@@ -162,57 +133,58 @@ def test_prefix_latents_equal_the_encoder_posterior_of_the_prefix_with_and_witho
 
 
 def test_contrastive_loss_reaches_the_encoder_and_w_but_not_the_key_encoder() -> None:
-    agent = _agent()
-    batch = _train_batch(agent)
+    agent = ccm_agent()
+    batch = train_batch(agent)
     z = agent.encode(batch.context)[1]
-    assert _reached(agent, agent.contrastive_losses(z, agent.keys(batch)).nce) == {"encoder", "score"}
+    assert reached(agent, agent.contrastive_losses(z, agent.keys(batch)).nce, MODULES) == {"encoder", "score"}
 
 
 def test_q_loss_reaches_encoder_and_q_and_the_kl_only_the_encoder() -> None:
-    agent = _agent({"algo.encoder.information_bottleneck": True})
-    critic, _ = agent.critic_losses(_train_batch(agent))
-    assert _reached(agent, critic.q) == {"encoder", "qf"}
-    assert critic.kl.item() > 0 and _reached(agent, critic.kl) == {"encoder"}
+    agent = ccm_agent({"algo.encoder.information_bottleneck": True})
+    critic, _ = critic_losses(agent, train_batch(agent))
+    assert reached(agent, critic.q, MODULES) == {"encoder", "qf"}
+    assert critic.kl.item() > 0 and reached(agent, critic.kl, MODULES) == {"encoder"}
 
 
 def test_exploration_losses_reach_only_the_exploration_networks() -> None:
-    agent = _agent()
-    batch = _train_batch(agent)
+    agent = ccm_agent()
+    batch = train_batch(agent)
     ir = agent.intrinsic_reward(batch, agent.keys(batch))
     assert not ir.z_prev.requires_grad and not ir.r_int.requires_grad
-    assert _reached(agent, agent.exploration_q_loss(batch, ir)) == {"explorer.qf"}
-    actor = agent.explorer.actor_losses(batch.rl.flat().obs, ir.z_prev)
-    assert _reached(agent, actor.v) == {"explorer.vf"}
-    assert _reached(agent, actor.policy) == {"explorer.policy", "explorer.qf"}  # update() steps only the policy
+    assert reached(agent, agent.exploration_q_loss(batch, ir), MODULES) == {"explorer.qf"}
+    actor = actor_losses(agent.explorer, batch.rl.flat().obs, ir.z_prev, agent.cfg.sac, agent.generators)
+    assert reached(agent, actor.v, MODULES) == {"explorer.vf"}
+    assert reached(agent, actor.policy, MODULES) == {"explorer.policy", "explorer.qf"}  # update() steps only the policy
 
 
 def test_update_steps_every_network_and_gives_momentum_encoder_and_targets_no_gradient() -> None:
-    agent = _agent()
+    agent = ccm_agent()
     before = _snapshot(agent)
-    stats = agent.update(_train_batch(agent))
+    stats = agent.update(train_batch(agent))
     assert all(np.isfinite(float(v)) for v in stats.values()) and stats["phase/pretrain"] == 0.0
     assert _changed(agent, before) == set(_modules(agent))  # targets and the key encoder by Polyak averaging
     for name in ("key_encoder", "target_vf", "explorer.target_vf"):
         assert all(p.grad is None for p in _modules(agent)[name].parameters()), name
-    assert agent.explorer.encoder is agent.encoder and "encoder" not in agent.explorer.optimizers
+    # the explorer reads CCM's z and has no encoder (nor an encoder optimiser) of its own
+    assert "encoder" not in agent.explorer.networks() and "encoder" not in agent.explorer.optimizers
 
 
 def test_pretraining_updates_train_only_the_encoder_and_w() -> None:
-    agent = _agent({"algo.pretrain_steps": 2})
+    agent = ccm_agent({"algo.pretrain_steps": 2})
     for i in range(2):
         before = _snapshot(agent)
-        stats = agent.update(_train_batch(agent, seed=i))
+        stats = agent.update(train_batch(agent, seed=i))
         assert stats["phase/pretrain"] == 1.0 and "loss/q" not in stats
         assert _changed(agent, before) == {"encoder", "key_encoder", "score"}
     before = _snapshot(agent)
-    assert agent.update(_train_batch(agent, seed=5))["phase/pretrain"] == 0.0
+    assert agent.update(train_batch(agent, seed=5))["phase/pretrain"] == 0.0
     assert _changed(agent, before) == set(_modules(agent))
 
 
 def test_pretraining_contrastive_step_lowers_the_contrastive_loss_on_a_fixed_batch() -> None:
     # the rlkit ±3e-3 last layer starts every z near 0 (logits ≈ 0, loss 10·log T), hence the larger lr
-    agent = _agent({"algo.pretrain_steps": 100, "algo.net.lr": 3e-3})
-    batch = _train_batch(agent)
+    agent = ccm_agent({"algo.pretrain_steps": 100, "algo.net.lr": 3e-3})
+    batch = train_batch(agent)
     first = float(agent.update(batch)["loss/contrastive"])
     assert first == pytest.approx(10 * math.log(agent.data_spec.meta_batch), rel=1e-3)
     for _ in range(98):
@@ -230,7 +202,7 @@ def _policy_action(policy, obs: np.ndarray, z: torch.Tensor) -> np.ndarray:
 
 
 def test_exploration_policy_acts_for_the_first_explore_episodes_then_the_exploitation_policy() -> None:
-    agent = _agent({"algo.explore_episodes": 2})
+    agent = ccm_agent({"algo.explore_episodes": 2})
     obs = np.random.default_rng(0).normal(size=(3, 2)).astype(np.float32)
     agent.reset(3, torch.Generator().manual_seed(1))
     np.testing.assert_allclose(
@@ -282,15 +254,15 @@ def test_each_seed_of_a_batched_agent_explores_and_draws_acting_noise_as_alone()
 
 
 def test_harness_posterior_conditioning_switches_a_slot_to_the_exploitation_policy() -> None:
-    agent = _agent({"algo.explore_episodes": 5})
+    agent = ccm_agent({"algo.explore_episodes": 5})
     agent.reset(2, torch.Generator().manual_seed(1))
-    agent.condition(np.array([1]), _batch(1, 4, 2, 2))
+    agent.condition(np.array([1]), random_transitions(1, 4, 2, 2))
     assert agent.exploring().tolist() == [True, False]
 
 
 @pytest.mark.parametrize("bottleneck", [False, True])
 def test_running_exploration_latent_is_the_posterior_mean_of_the_online_context(bottleneck: bool) -> None:
-    agent = _agent({"algo.encoder.information_bottleneck": bottleneck})
+    agent = ccm_agent({"algo.encoder.information_bottleneck": bottleneck})
     agent.reset(2, torch.Generator().manual_seed(1))
     rng = np.random.default_rng(0)
     for _ in range(4):
@@ -310,7 +282,7 @@ def test_defaults_follow_the_official_code_and_ask_for_two_context_draws() -> No
     assert (cfg.encoder.latent_dim, cfg.encoder.hidden, cfg.net.hidden) == (7, (400, 400, 400), (300, 300))
     assert not cfg.encoder.information_bottleneck and cfg.encoder.use_next_obs and cfg.sac.reward_scale == 10.0
     assert cfg.contrastive_weight == 10.0 and cfg.pretrain_steps == 80_000
-    assert _agent().data_spec.num_context_draws == 2
+    assert ccm_agent().data_spec.num_context_draws == 2
     assert resolve("ccm", "half-cheetah-dir", budget="paper").algo.encoder.hidden == (400, 400, 400)
 
 
@@ -331,26 +303,26 @@ def test_invalid_config_values_are_refused(bad: dict) -> None:
 
 
 def test_state_dict_round_trip_keeps_the_phase_the_explorer_and_the_key_encoder() -> None:
-    agent = _agent({"algo.pretrain_steps": 1})
-    agent.update(_train_batch(agent))
-    agent.update(_train_batch(agent, seed=3))
-    clone = _agent({"algo.pretrain_steps": 1})
+    agent = ccm_agent({"algo.pretrain_steps": 1})
+    agent.update(train_batch(agent))
+    agent.update(train_batch(agent, seed=3))
+    clone = ccm_agent({"algo.pretrain_steps": 1})
     clone.load_state_dict(copy.deepcopy(agent.state_dict()))  # optimiser states are live references
     assert clone.num_updates == 2
     for n, m in _modules(agent).items():
         for a, b in zip(m.parameters(), _modules(clone)[n].parameters(), strict=True):
             assert torch.equal(a, b), n
-    assert clone.explorer.encoder is clone.encoder
-    stats = [{k: float(v) for k, v in a.update(_train_batch(a, seed=9)).items()} for a in (agent, clone)]
+    assert "encoder" not in clone.explorer.networks()
+    stats = [{k: float(v) for k, v in a.update(train_batch(a, seed=9)).items()} for a in (agent, clone)]
     assert stats[0] == stats[1]
 
 
 def test_sac_v2_temperature_is_tuned_separately_for_both_agents_when_the_budget_asks_for_it() -> None:
-    agent = _agent({"algo.sac.learn_temperature": True})
+    agent = ccm_agent({"algo.sac.learn_temperature": True})
     temps = (agent.temperature, agent.explorer.temperature)
     assert temps[0] is not temps[1]
     before = [t.log_alpha.detach().clone() for t in temps]
-    stats = agent.update(_train_batch(agent))
+    stats = agent.update(train_batch(agent))
     assert all(not torch.equal(b, t.log_alpha.detach()) for b, t in zip(before, temps))
     assert {"alpha", "explore/alpha"} <= stats.keys()
 
@@ -360,20 +332,20 @@ def test_sac_v2_temperature_is_tuned_separately_for_both_agents_when_the_budget_
 
 @pytest.mark.parametrize("bottleneck", [False, True])
 def test_pretraining_and_rl_updates_read_nothing_back_to_the_host(bottleneck: bool) -> None:
-    agent = _agent({"algo.pretrain_steps": 1, "algo.encoder.information_bottleneck": bottleneck})
-    assert assert_update_reads_nothing_back(agent, _train_batch(agent))["phase/pretrain"] == 1.0
-    stats = assert_update_reads_nothing_back(agent, _train_batch(agent, seed=3))
+    agent = ccm_agent({"algo.pretrain_steps": 1, "algo.encoder.information_bottleneck": bottleneck})
+    assert assert_update_reads_nothing_back(agent, train_batch(agent))["phase/pretrain"] == 1.0
+    stats = assert_update_reads_nothing_back(agent, train_batch(agent, seed=3))
     assert stats["phase/pretrain"] == 0.0 and {"loss/contrastive", "explore/loss/q"} <= stats.keys()
 
 
 def test_pretraining_and_rl_updates_create_every_tensor_on_the_agents_device() -> None:
-    agent = _agent({"algo.pretrain_steps": 1})
-    assert_update_names_every_device(agent, _train_batch(agent))  # pre-training
-    assert_update_names_every_device(agent, _train_batch(agent, seed=3))  # RL, with the intrinsic reward
+    agent = ccm_agent({"algo.pretrain_steps": 1})
+    assert_update_names_every_device(agent, train_batch(agent))  # pre-training
+    assert_update_names_every_device(agent, train_batch(agent, seed=3))  # RL, with the intrinsic reward
 
 
 def test_acting_creates_every_tensor_on_the_agents_device() -> None:
-    agent = _agent({"algo.explore_episodes": 1})
+    agent = ccm_agent({"algo.explore_episodes": 1})
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(2, 2)).astype(np.float32)
     with default_device_meta():
@@ -388,21 +360,21 @@ def test_acting_creates_every_tensor_on_the_agents_device() -> None:
 
 
 def test_the_contrastive_score_and_the_explorer_are_moved_to_the_agents_device(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert_networks_placed_on_the_device(_agent, monkeypatch)
+    assert_networks_placed_on_the_device(ccm_agent, monkeypatch)
 
 
 @pytest.mark.parametrize("pretrain_steps", [0, 1])
 def test_bf16_update_is_finite_close_to_fp32_and_keeps_fp32_weights(pretrain_steps: int) -> None:
     def build():
-        return _agent({"algo.pretrain_steps": pretrain_steps})
+        return ccm_agent({"algo.pretrain_steps": pretrain_steps})
 
-    assert_bf16_update_close_to_fp32(build, _train_batch(build()))
+    assert_bf16_update_close_to_fp32(build, train_batch(build()))
 
 
 def test_the_intrinsic_reward_is_computed_in_fp32_under_bf16_autocast() -> None:
     # bf16 rounds CE(z_prev) − CE(z_new), a difference of two nearly equal numbers, to 0
-    agent = _agent()
-    batch = _train_batch(agent)
+    agent = ccm_agent()
+    batch = train_batch(agent)
     keys = agent.keys(batch)
     state = agent.generators[0].get_state()
     fp32 = agent.intrinsic_reward(batch, keys)

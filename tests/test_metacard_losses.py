@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from metacard.core.nets import PolicyOutput
+from metacard.core.sac import policy_loss
 from metacard.critic import ContextAwareCritic
 from metacard.losses import (
-    actor_loss,
     auxiliary_loss,
     card_loss,
     critic_loss,
@@ -95,7 +95,19 @@ def test_card_loss_adds_reward_loss_and_l1_csf_error_per_head_eq14() -> None:
     psi = t([[[1.0, 1.0], [0.0, 0.0]], [[2.0, 0.0], [0.0, 2.0]]])
     psi_hat = t([[1.5, 0.5], [0.0, 1.0]])
     # every row of both heads is 1 away in L1: 1.8125 + 1 + 1
-    assert card_loss(t(1.8125), psi, psi_hat).item() == pytest.approx(3.8125)
+    assert card_loss(t(1.8125), psi, psi_hat).total.item() == pytest.approx(3.8125)
+
+
+def test_card_loss_in_its_scale_free_form_sums_the_scale_free_terms_and_refuses_other_forms() -> None:
+    psi = t([[[1.0, 1.0], [0.0, 0.0]], [[2.0, 0.0], [0.0, 2.0]]])
+    psi_hat, w_bar = t([[1.5, 0.5], [0.0, 1.0]]), t([[1.0, 0.0], [0.0, 2.0]])
+    r, psi_term = scale_free_card_terms(t(1.8125), psi, psi_hat, w_bar, 2.0)
+    got = card_loss(t(1.8125), psi, psi_hat, "scale_free", w_bar, 2.0)
+    assert (got.r.item(), got.psi.item(), got.total.item()) == (r.item(), psi_term.item(), (r + psi_term).item())
+    with pytest.raises(ValueError, match="card_form"):
+        card_loss(t(1.8125), psi, psi_hat, "scale_free")  # no w(z̄)
+    with pytest.raises(ValueError, match="card_form"):
+        card_loss(t(1.8125), psi, psi_hat, "other", w_bar)  # type: ignore[arg-type]
 
 
 def test_encoder_loss_weights_kl_sum_by_alpha_and_card_by_beta_eq15() -> None:
@@ -107,12 +119,12 @@ def test_encoder_loss_weights_kl_sum_by_alpha_and_card_by_beta_eq15() -> None:
     assert not no_card.requires_grad  # β = 0: L_CARD is not in the graph at all
 
 
-def test_actor_loss_is_entropy_regularised_negative_q_plus_rlkit_regularisers_eq13() -> None:
+def test_policy_loss_is_entropy_regularised_negative_q_plus_rlkit_regularisers_eq13() -> None:
     pi = PolicyOutput(
         action=t([[0.0], [0.0]]), log_prob=t([[-1.0], [0.5]]), mean=t([[1.0], [0.0]]), log_std=t([[0.0], [-1.0]])
     )
     # α log π − Q = (-2.5, -0.75) -> -1.625; 0.1 * mean(μ²) = 0.05; 0.2 * mean(log σ²) = 0.1
-    assert actor_loss(pi, t([[2.0], [1.0]]), 0.5, 0.1, 0.2).item() == pytest.approx(-1.475)
+    assert policy_loss(pi, t([[2.0], [1.0]]), 0.5, 0.1, 0.2).item() == pytest.approx(-1.475)
 
 
 def test_every_loss_on_a_seed_axis_gives_each_seeds_value_alone() -> None:
@@ -125,7 +137,7 @@ def test_every_loss_on_a_seed_axis_gives_each_seeds_value_alone() -> None:
     x |= {"done": (torch.rand(k, b, 1, generator=g) < 0.5).float(), "kl": torch.rand(k, tasks, generator=g)}
     x |= {"l_r": torch.rand(k, generator=g), "l_card": torch.rand(k, generator=g)}
     x |= {"log_prob": torch.randn(k, b, 1, generator=g), "mean": torch.randn(k, b, a, generator=g)}
-    x |= {"alpha": torch.tensor([0.5, 1.0, 2.0])[:, None, None]}  # α per seed [K, 1, 1], as the agent passes it
+    x |= {"temperature": torch.tensor([0.5, 1.0, 2.0])[:, None, None]}  # α_SAC per seed [K, 1, 1], as passed
     x["psi_hat"] = csf_target(x["phi"], x["done"], x["psi_next"], x["w"], 0.9)
 
     def pi(x: dict[str, torch.Tensor]) -> PolicyOutput:
@@ -139,14 +151,17 @@ def test_every_loss_on_a_seed_axis_gives_each_seeds_value_alone() -> None:
         "csf_target": lambda x: csf_target(x["phi"], x["done"], x["psi_next"], x["w"], 0.9),
         "q_target": lambda x: q_target(x["psi_hat"], x["w"], x["rew"]),
         "critic_loss": lambda x: critic_loss(q_values(x["psi"], x["w"]), x["rew"]),
-        "card_loss": lambda x: card_loss(x["l_r"], x["psi"], x["psi_hat"]),
+        "card_loss": lambda x: torch.stack(card_loss(x["l_r"], x["psi"], x["psi_hat"]), -1),
+        "card_loss_scale_free": lambda x: torch.stack(
+            card_loss(x["l_r"], x["psi"], x["psi_hat"], "scale_free", x["w"], 3.0), -1
+        ),
         "scale_free_card_terms": lambda x: torch.stack(
             scale_free_card_terms(x["l_r"], x["psi"], x["psi_hat"], x["w"], 3.0), -1
         ),
         "reward_q_target": lambda x: reward_q_target(x["rew"], x["done"], x["psi_next"], x["w"], 0.9),
         "encoder_loss": lambda x: encoder_loss(x["l_r"], x["kl"], x["l_card"], 0.1, 0.01),
         "reduce_kl_mean": lambda x: reduce_kl(x["kl"], "mean"),
-        "actor_loss": lambda x: actor_loss(pi(x), x["rew"], x["alpha"], 0.1, 0.2),
+        "policy_loss": lambda x: policy_loss(pi(x), x["rew"], x["temperature"], 0.1, 0.2),
     }
     for name, loss in cases.items():
         batched = loss(x)

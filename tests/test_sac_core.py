@@ -18,16 +18,15 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-import baselines.ccm
-import baselines.pearl
 import baselines.sfc
 import metacard.agent
-from harness.config.registry import get_method
-from harness.config.run_config import resolve
+import metacard.core.pearl
 from metacard.core.nets import MLP, EnsembleMLP, TanhGaussianPolicy
+from metacard.core.pearl import actor_losses, critic_losses
+from metacard.core.routing import parameters, routed_step
 from metacard.core.sac import Temperature, soft_update, temperature_loss
-from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch, TransitionBatch
+from tests.helpers import Spy, attr, smoke_agent
 
 OBS, ACT = 2, 2
 SAC_FAMILY = ("pearl", "sfc", "ccm", "sac", "oracle", "metacard")
@@ -35,13 +34,12 @@ DELTA = 0.25  # added to a network's output bias: moves every output by exactly 
 
 
 def build(method: str, act_dim: int = ACT, **algo: object) -> Any:
-    """A smoke-size agent of ``method`` on [OBS]-dim observations, seed 0; CCM without pre-training."""
+    """`smoke_agent` of ``method`` with the ``algo.*`` overrides ``algo`` (keys without the prefix); CCM without
+    pre-training."""
     overrides = {f"algo.{k}": v for k, v in algo.items()}
     if method == "ccm":
         overrides.setdefault("algo.pretrain_steps", 0)
-    cfg = resolve(method, "point-robot", budget="smoke", overrides=overrides)
-    seed_torch_init(0)
-    return get_method(method).build(cfg.algo, OBS, act_dim, torch.Generator().manual_seed(0))
+    return smoke_agent(method, overrides, act_dim)
 
 
 def batch_for(agent: Any, seed: int = 0) -> TrainBatch:
@@ -64,12 +62,6 @@ def batch_for(agent: Any, seed: int = 0) -> TrainBatch:
     return TrainBatch.stack([TrainBatch(torch.arange(t), part(spec.context_size), part(spec.batch_size), extra)])
 
 
-def attr(obj: Any, dotted: str) -> Any:
-    for name in dotted.split("."):
-        obj = getattr(obj, name)
-    return obj
-
-
 def output_bias(module: nn.Module) -> nn.Parameter:
     """The bias of a network's output layer: adding δ to it adds δ to every output."""
     if isinstance(module, EnsembleMLP):
@@ -82,22 +74,6 @@ def output_bias(module: nn.Module) -> nn.Parameter:
 def shift(module: nn.Module, delta: float) -> None:
     with torch.no_grad():
         output_bias(module).add_(delta)
-
-
-class Spy:
-    """Wraps ``module.name`` (a function the code under test calls by that name) and records every call's
-    positional arguments and result, calling through unchanged."""
-
-    def __init__(self, monkeypatch: pytest.MonkeyPatch, module: ModuleType, name: str) -> None:
-        self.calls: list[tuple[tuple[Any, ...], Any]] = []
-        real = getattr(module, name)
-
-        def wrapper(*args: Any, **kwargs: Any) -> Any:
-            out = real(*args, **kwargs)
-            self.calls.append((args, out))
-            return out
-
-        monkeypatch.setattr(module, name, wrapper)
 
 
 # ---- the Polyak update ------------------------------------------------------------------------------
@@ -154,11 +130,11 @@ def test_every_target_network_follows_its_online_network_by_polyak_averaging_in_
 
 
 def _pearl_q(agent: Any, batch: TrainBatch) -> Tensor:
-    return agent.critic_losses(batch)[0].q
+    return critic_losses(agent, batch)[0].q
 
 
 def _sfc_psi(agent: Any, batch: TrainBatch) -> Tensor:
-    critic, z = agent.critic_losses(batch)
+    critic, z = critic_losses(agent, batch)
     return agent.feature_losses(batch, z, critic.q, critic.kl).psi
 
 
@@ -168,13 +144,20 @@ def _ccm_explorer_q(agent: Any, batch: TrainBatch) -> Tensor:
 
 BOOTSTRAPS: dict[str, tuple[str, ModuleType, str, str, str, Callable[[Any, TrainBatch], Tensor]]] = {
     # case: (method, module and function that receive the bootstrap value as argument 2, target, online, loss)
-    "pearl-v": ("pearl", baselines.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
-    "sac-v": ("sac", baselines.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
-    "oracle-v": ("oracle", baselines.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
-    "sfc-v": ("sfc", baselines.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
+    "pearl-v": ("pearl", metacard.core.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
+    "sac-v": ("sac", metacard.core.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
+    "oracle-v": ("oracle", metacard.core.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
+    "sfc-v": ("sfc", metacard.core.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
     "sfc-psi": ("sfc", baselines.sfc, "sf_td_target", "target_psi", "psi", _sfc_psi),
-    "ccm-v": ("ccm", baselines.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
-    "ccm-explorer-v": ("ccm", baselines.ccm, "bellman_target", "explorer.target_vf", "explorer.vf", _ccm_explorer_q),
+    "ccm-v": ("ccm", metacard.core.pearl, "bellman_target", "target_vf", "vf", _pearl_q),
+    "ccm-explorer-v": (
+        "ccm",
+        metacard.core.pearl,
+        "bellman_target",
+        "explorer.target_vf",
+        "explorer.vf",
+        _ccm_explorer_q,
+    ),
     "metacard-eq10": (  # ψ̂ of Eq. 10, which Eq. 11's critic target and L_CARD read
         "metacard",
         metacard.agent,
@@ -224,7 +207,7 @@ def test_pearl_family_q_target_is_the_scaled_reward_plus_the_discounted_target_v
     shift(agent.target_vf, 0.5)
     batch = batch_for(agent)
     state = agent.generators[0].get_state()
-    critic, _ = agent.critic_losses(batch)
+    critic, _ = critic_losses(agent, batch)
     agent.generators[0].set_state(state)
     with torch.no_grad():
         _, z_task = agent.encode(batch.context)  # the same z, from the same draw
@@ -250,7 +233,7 @@ def test_pearl_family_soft_value_target_policy_and_temperature_losses_by_hand() 
     g = torch.Generator().manual_seed(5)
     obs, z_bar = torch.randn(1, 12, OBS, generator=g), torch.randn(1, 12, agent.latent_dim, generator=g)
     state = agent.generators[0].get_state()
-    actor = agent.actor_losses(obs, z_bar)
+    actor = actor_losses(agent, obs, z_bar, agent.cfg.sac, agent.generators)
     agent.generators[0].set_state(state)
     with torch.no_grad():
         x = torch.cat([obs, z_bar], -1)
@@ -363,17 +346,19 @@ def test_the_actors_q_reaches_the_policy_through_the_action(method: str, monkeyp
     agent = build(method)
     batch = batch_for(agent)
     if method == "metacard":
-        spy = Spy(monkeypatch, metacard.agent, "actor_loss")
+        spy = Spy(monkeypatch, metacard.agent, "policy_loss")
         agent.losses(batch)
         policies = [agent.policy]
     else:
-        spy = Spy(monkeypatch, baselines.pearl, "policy_loss")
-        _, z = agent.critic_losses(batch)
+        spy = Spy(monkeypatch, metacard.core.pearl, "policy_loss")
+        _, z = critic_losses(agent, batch)
         obs = batch.rl.flat().obs
-        agent.actor_losses(obs, z.detach())
+        sac, generators = agent.cfg.sac, agent.generators
+        actor_losses(agent, obs, z.detach(), sac, generators)
         policies = [agent.policy]
         if method == "ccm":  # the exploration agent's own actor, on z_prev
-            agent.explorer.actor_losses(obs, agent.intrinsic_reward(batch, agent.keys(batch)).z_prev)
+            z_prev = agent.intrinsic_reward(batch, agent.keys(batch)).z_prev
+            actor_losses(agent.explorer, obs, z_prev, sac, generators)
             policies.append(agent.explorer.policy)
     assert len(spy.calls) == len(policies)
     for (args, _), policy in zip(spy.calls, policies, strict=True):
@@ -415,3 +400,54 @@ def test_the_entropy_target_defaults_to_minus_the_action_dimension(method: str) 
     assert [t.target_entropy for t in temperatures] == [-3.0] * len(temperatures)
     given = build(method, act_dim=3, **{"sac.learn_temperature": True, "sac.target_entropy": -0.5})
     assert given.networks()["temperature"].target_entropy == -0.5
+
+
+# ---- the routed step ------------------------------------------------------------------------------------
+
+
+def _two_layers() -> tuple[nn.Linear, nn.Linear, list[torch.optim.Optimizer]]:
+    torch.manual_seed(0)
+    first, second = nn.Linear(2, 2), nn.Linear(2, 1)
+    return first, second, [torch.optim.SGD(m.parameters(), lr=1.0) for m in (first, second)]
+
+
+def test_routed_step_backpropagates_each_loss_into_its_own_parameters_and_adds_shared_routes() -> None:
+    # L_a = Σ second(first(x)) reaches both layers, but is routed into `second` only; L_b = Σ first(x)²
+    # goes to `first`, and L_c = 2 Σ first(x) also to `first`: its gradient is ∇L_b + ∇L_c, never ∇L_a
+    first, second, optimizers = _two_layers()
+    x = torch.tensor([[1.0, -2.0], [0.5, 3.0]])
+    h = first(x)
+    losses = (second(h).sum().reshape(1), h.pow(2).sum().reshape(1), 2.0 * h.sum().reshape(1))
+    want_second = torch.autograd.grad(losses[0].sum(), list(second.parameters()), retain_graph=True)
+    want_first = torch.autograd.grad((losses[1] + losses[2]).sum(), list(first.parameters()), retain_graph=True)
+    before = [p.detach().clone() for m in (first, second) for p in m.parameters()]
+    routed_step(
+        optimizers, [(losses[0], parameters(second)), (losses[1], parameters(first)), (losses[2], first.parameters())]
+    )
+    after = [p.detach() for m in (first, second) for p in m.parameters()]
+    for old, new, grad in zip(before, after, [*want_first, *want_second], strict=True):
+        torch.testing.assert_close(new, old - grad)  # SGD, lr 1: θ − ∇θ of its own routes alone
+
+
+def test_routed_step_starts_from_zero_gradients_and_skips_frozen_or_constant_routes() -> None:
+    first, second, optimizers = _two_layers()
+    for p in (*first.parameters(), *second.parameters()):
+        p.grad = torch.full_like(p, 100.0)  # left over from elsewhere: must not be applied
+    second.requires_grad_(False)
+    x = torch.tensor([[1.0, -2.0]])
+    h = first(x)
+    frozen_before = [p.detach().clone() for p in second.parameters()]
+    want = torch.autograd.grad(h.sum(), list(first.parameters()), retain_graph=True)
+    before = [p.detach().clone() for p in first.parameters()]
+    constant = torch.zeros(1)  # no graph: α_SAC's loss when it is fixed
+    routed_step(
+        optimizers,
+        [
+            (h.sum().reshape(1), first.parameters()),
+            (second(h).sum().reshape(1), second.parameters()),
+            (constant, first.parameters()),
+        ],
+    )
+    for old, new, grad in zip(before, first.parameters(), want, strict=True):
+        torch.testing.assert_close(new.detach(), old - grad)
+    assert all(torch.equal(a, b) for a, b in zip(frozen_before, second.parameters()))

@@ -8,25 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.varibad import stack_trials
-from harness.config.registry import get_method
-from harness.config.run_config import resolve
-from harness.suites import make_suite
+from metacard.core.buffers import stack_trials
 from metacard.core.protocols import TrialBatch
 from metacard.core.seeds import split_state
-from tests.test_seed_axis import _flat_tensors
+from tests.helpers import flat_tensors, point_robot_method
 
 METHODS = ("rl2", "varibad")
 SEEDS = (0, 1, 2)
 TOL = 1e-5
 ACT = 2
-OVERRIDES = {"algo.precollect_frames": 0}
-
-
-def _setup(method: str):
-    cfg = resolve(method, "point-robot", budget="smoke", overrides=OVERRIDES if method == "varibad" else {})
-    obs_dim = make_suite("point-robot", 0, cfg.suite).make_env().obs_dim
-    return get_method(method), cfg, obs_dim
+OVERRIDES = {"varibad": {"algo.precollect_frames": 0}}
 
 
 def seed_trials(obs_dim: int, data_seed: int, n: int = 4, length: int = 9) -> TrialBatch:
@@ -63,7 +54,7 @@ def _data(obs_dim: int, data_seeds: list[int], updates: int = 2) -> list[TrialBa
 
 @pytest.mark.parametrize("method", METHODS)
 def test_each_seed_of_a_batched_recurrent_agent_learns_as_that_seed_alone(method: str) -> None:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     data = _data(obs_dim, list(SEEDS))
     together = spec.build_seeds(cfg.algo, obs_dim, ACT, SEEDS, torch.device("cpu"))
     assert together.num_seeds == len(SEEDS)
@@ -76,7 +67,7 @@ def test_each_seed_of_a_batched_recurrent_agent_learns_as_that_seed_alone(method
             assert got.keys() == want.keys()
             for name in want:
                 torch.testing.assert_close(got[name][k], want[name][0], atol=TOL, rtol=TOL, msg=f"{name}, {step}")
-        mine, lone = _flat_tensors(split_state(state, k, len(SEEDS))), _flat_tensors(alone.state_dict())
+        mine, lone = flat_tensors(split_state(state, k, len(SEEDS))), flat_tensors(alone.state_dict())
         assert mine.keys() == lone.keys()
         for name, t in lone.items():
             if t.is_floating_point():
@@ -87,12 +78,12 @@ def test_each_seed_of_a_batched_recurrent_agent_learns_as_that_seed_alone(method
 
 @pytest.mark.parametrize("method", METHODS)
 def test_changing_one_seeds_trials_changes_no_other_seed(method: str) -> None:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     states = []
     for data_seeds in ([0, 1, 2], [0, 7, 2]):
         agent = spec.build_seeds(cfg.algo, obs_dim, ACT, SEEDS, torch.device("cpu"))
         _learn(agent, _data(obs_dim, data_seeds))
-        states.append(_flat_tensors(agent.state_dict()["nets"]))
+        states.append(flat_tensors(agent.state_dict()["nets"]))
     a, b = states
     for name in a:
         for k in (0, 2):
@@ -104,7 +95,7 @@ def test_changing_one_seeds_trials_changes_no_other_seed(method: str) -> None:
 def test_a_batched_recurrent_agent_acts_per_seed_with_each_seeds_networks(method: str) -> None:
     """Two steps on K × E seed-major slots (the second after a belief update): seed k's actions are seed k's
     alone; a seed none of whose slots is active draws nothing, as a lone agent whose slots are all done."""
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     e = 2
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(len(SEEDS) * e, obs_dim)).astype(np.float32)

@@ -2,58 +2,28 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
 from baselines.sfc import SFCConfig, reward_regression_loss, sf_td_loss, sf_td_target
-from harness.config.registry import get_method
 from harness.config.run_config import resolve
-from metacard.core.seeding import seed_torch_init
+from metacard.core.pearl import critic_losses
 from metacard.core.types import TrainBatch
-from tests.test_pearl import (
-    _batch,
+from tests.device_checks import (
     assert_bf16_update_close_to_fp32,
     assert_networks_placed_on_the_device,
     assert_update_names_every_device,
     assert_update_reads_nothing_back,
 )
+from tests.helpers import reached, smoke_agent, train_batch
 
 NETS = ("encoder", "policy", "qf", "vf", "target_vf", "phi", "w", "psi", "target_psi")
 
 
-def _agent(overrides: dict | None = None):
-    cfg = resolve("sfc", "point-robot", budget="smoke", overrides=overrides)
-    seed_torch_init(0)
-    return get_method("sfc").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
-
-
-def _train_batch(agent, terminal_every: int = 0) -> TrainBatch:
-    spec = agent.data_spec
-    rl = _batch(spec.meta_batch, spec.batch_size, 2, 2, seed=1)
-    if terminal_every:
-        term = torch.zeros_like(rl.terminated)
-        term[:, ::terminal_every] = 1.0
-        rl = dataclasses.replace(rl, terminated=term)
-    one_seed = TrainBatch(torch.arange(spec.meta_batch), _batch(spec.meta_batch, spec.context_size, 2, 2), rl)
-    return TrainBatch.stack([one_seed])  # the seed axis, K = 1
-
-
-def _reached(agent, loss: torch.Tensor) -> set[str]:
-    for n in NETS:
-        for p in getattr(agent, n).parameters():
-            p.grad = None
-    loss.backward(retain_graph=True)
-    return {
-        n for n in NETS if any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(agent, n).parameters())
-    }
-
-
 def _losses(agent, batch: TrainBatch):
-    critic, z = agent.critic_losses(batch)
+    critic, z = critic_losses(agent, batch)
     return critic, agent.feature_losses(batch, z, critic.q, critic.kl), z
 
 
@@ -93,8 +63,8 @@ class _Constant(nn.Module):
 
 
 def test_agent_sf_loss_uses_phi_as_cumulant_and_the_target_network_at_the_next_state() -> None:
-    agent = _agent({"algo.sac.discount": 0.5})
-    batch = _train_batch(agent, terminal_every=2)  # every other transition ends in a terminal state
+    agent = smoke_agent("sfc", {"algo.sac.discount": 0.5})
+    batch = train_batch(agent, terminal_every=2)  # every other transition ends in a terminal state
     agent.phi = _Constant(torch.tensor([[1.0, 2.0] + [0.0] * (agent.cfg.feature_dim - 2)]))
     agent.target_psi = _Constant(torch.tensor([[4.0, -2.0] + [0.0] * (agent.cfg.feature_dim - 2)]))
     agent.psi = _Constant(torch.zeros(1, agent.cfg.feature_dim))
@@ -109,35 +79,35 @@ def test_agent_sf_loss_uses_phi_as_cumulant_and_the_target_network_at_the_next_s
 
 
 def test_reward_loss_reaches_phi_w_and_encoder_only() -> None:
-    agent = _agent()
-    _, feat, _ = _losses(agent, _train_batch(agent))
-    assert _reached(agent, feat.r) == {"encoder", "phi", "w"}
+    agent = smoke_agent("sfc")
+    _, feat, _ = _losses(agent, train_batch(agent))
+    assert reached(agent, feat.r, NETS) == {"encoder", "phi", "w"}
 
 
 def test_sf_loss_reaches_psi_and_encoder_but_no_target_or_policy() -> None:
-    agent = _agent()
-    _, feat, _ = _losses(agent, _train_batch(agent))
-    assert _reached(agent, feat.psi) == {"encoder", "psi"}
+    agent = smoke_agent("sfc")
+    _, feat, _ = _losses(agent, train_batch(agent))
+    assert reached(agent, feat.psi, NETS) == {"encoder", "psi"}
 
 
 def test_encoder_loss_reaches_only_the_networks_of_its_terms() -> None:
-    agent = _agent()
-    _, feat, _ = _losses(agent, _train_batch(agent))
-    assert _reached(agent, feat.encoder) == {"encoder", "phi", "w", "psi"}  # update() steps only the encoder on it
-    agent = _agent({"algo.critic_trains_encoder": True})
-    _, feat, _ = _losses(agent, _train_batch(agent))
-    assert _reached(agent, feat.encoder) == {"encoder", "phi", "w", "psi", "qf"}
+    agent = smoke_agent("sfc")
+    _, feat, _ = _losses(agent, train_batch(agent))
+    assert reached(agent, feat.encoder, NETS) == {"encoder", "phi", "w", "psi"}  # update() steps only the encoder on it
+    agent = smoke_agent("sfc", {"algo.critic_trains_encoder": True})
+    _, feat, _ = _losses(agent, train_batch(agent))
+    assert reached(agent, feat.encoder, NETS) == {"encoder", "phi", "w", "psi", "qf"}
 
 
 def _encoder_grad_after_update(overrides: dict | None) -> list[torch.Tensor]:
-    agent = _agent(overrides)
-    agent.update(_train_batch(agent))
+    agent = smoke_agent("sfc", overrides)
+    agent.update(train_batch(agent))
     return [p.grad.clone() for p in agent.encoder.parameters()]  # what the encoder stepped on
 
 
 def _encoder_grad_of(overrides: dict | None, with_q: bool) -> list[torch.Tensor]:
-    agent = _agent(overrides)  # same seeds: the same z draws as in update()
-    critic, feat, _ = _losses(agent, _train_batch(agent))
+    agent = smoke_agent("sfc", overrides)  # same seeds: the same z draws as in update()
+    critic, feat, _ = _losses(agent, train_batch(agent))
     cfg = agent.cfg
     n = agent.data_spec.meta_batch * agent.data_spec.batch_size  # the SF terms are sums over the T·B transitions
     loss = critic.kl + n * (cfg.reward_weight * feat.r + cfg.sf_weight * feat.psi) + (critic.q if with_q else 0.0)
@@ -155,9 +125,9 @@ def test_update_trains_the_encoder_on_kl_and_sf_losses_and_on_q_only_if_configur
 
 
 def test_update_steps_every_network_and_targets_only_by_polyak() -> None:
-    agent = _agent()
+    agent = smoke_agent("sfc")
     before = {n: [p.detach().clone() for p in getattr(agent, n).parameters()] for n in NETS}
-    stats = agent.update(_train_batch(agent))
+    stats = agent.update(train_batch(agent))
     assert all(np.isfinite(float(v)) for v in stats.values())
     assert {"loss/r", "loss/sf", "loss/encoder", "loss/q", "loss/kl"} <= stats.keys()
     for n, old in before.items():
@@ -194,8 +164,8 @@ def test_unknown_sfc_override_is_refused() -> None:
 
 
 def test_state_dict_round_trip_includes_the_successor_feature_networks() -> None:
-    agent, clone = _agent(), _agent({"algo.sac.discount": 0.9})
-    agent.update(_train_batch(agent))
+    agent, clone = smoke_agent("sfc"), smoke_agent("sfc", {"algo.sac.discount": 0.9})
+    agent.update(train_batch(agent))
     clone.load_state_dict(agent.state_dict())
     for n in ("phi", "w", "psi", "target_psi"):
         for a, b in zip(getattr(agent, n).parameters(), getattr(clone, n).parameters(), strict=True):
@@ -204,9 +174,9 @@ def test_state_dict_round_trip_includes_the_successor_feature_networks() -> None
 
 
 def test_sac_v2_temperature_is_tuned_when_the_budget_asks_for_it() -> None:
-    agent = _agent({"algo.sac.learn_temperature": True})
+    agent = smoke_agent("sfc", {"algo.sac.learn_temperature": True})
     before = agent.temperature.log_alpha.detach().clone()
-    stats = agent.update(_train_batch(agent))
+    stats = agent.update(train_batch(agent))
     assert not torch.equal(before, agent.temperature.log_alpha.detach())
     assert float(stats["alpha"]) == pytest.approx(agent.temperature.value.item(), rel=1e-2)
 
@@ -216,22 +186,22 @@ def test_sac_v2_temperature_is_tuned_when_the_budget_asks_for_it() -> None:
 
 @pytest.mark.parametrize("critic_trains_encoder", [False, True])
 def test_update_reads_nothing_back_to_the_host(critic_trains_encoder: bool) -> None:
-    agent = _agent({"algo.critic_trains_encoder": critic_trains_encoder})
-    stats = assert_update_reads_nothing_back(agent, _train_batch(agent))
+    agent = smoke_agent("sfc", {"algo.critic_trains_encoder": critic_trains_encoder})
+    stats = assert_update_reads_nothing_back(agent, train_batch(agent))
     assert {"loss/r", "loss/sf", "loss/encoder", "loss/q"} <= stats.keys()
 
 
 def test_update_creates_every_tensor_on_the_agents_device() -> None:
-    agent = _agent()
-    assert_update_names_every_device(agent, _train_batch(agent))
+    agent = smoke_agent("sfc")
+    assert_update_names_every_device(agent, train_batch(agent))
 
 
 def test_the_successor_feature_networks_are_moved_to_the_agents_device(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert_networks_placed_on_the_device(_agent, monkeypatch)
-    agent = _agent()  # on_device restored
+    assert_networks_placed_on_the_device(lambda: smoke_agent("sfc"), monkeypatch)
+    agent = smoke_agent("sfc")  # on_device restored
     assert {"phi", "w", "psi", "target_psi"} <= {n for n, m in vars(agent).items() if isinstance(m, nn.Module)}
 
 
 def test_bf16_update_is_finite_close_to_fp32_and_keeps_fp32_weights() -> None:
-    agent = _agent()
-    assert_bf16_update_close_to_fp32(_agent, _train_batch(agent))
+    agent = smoke_agent("sfc")
+    assert_bf16_update_close_to_fp32(lambda: smoke_agent("sfc"), train_batch(agent))

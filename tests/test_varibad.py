@@ -11,84 +11,25 @@ import pytest
 import torch
 
 from baselines.varibad import (
-    TrialBuffer,
-    VariBADAgent,
     VariBADConfig,
     gaussian_kl,
     kl_to_previous,
-    load_buffer_states,
-    stack_buffer_states,
     subsample,
 )
-from harness.config.registry import get_method
 from harness.config.run_config import resolve
-from harness.suites import make_suite
 from harness.training.collect import rollout
 from harness.training.onpolicy import trials_from_rollout
-from harness.training.trainer import make_trainer
+from metacard.core.buffers import TrialBuffer, load_buffer_states, stack_buffer_states
 from metacard.core.protocols import OnPolicyAgent, TrialBatch
-from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TransitionBatch
 from tests.device_checks import host_reads
+from tests.helpers import act_and_observe, random_trials, short_trainer, varibad_agent
 
 OBS, ACT = 2, 2
-TINY = {
-    "latent_dim": 2,
-    "encoder_hidden": 8,
-    "state_embed": 4,
-    "action_embed": 4,
-    "reward_embed": 4,
-    "policy_hidden": (8,),
-    "policy_embed": 4,
-    "reward_decoder_hidden": (8,),
-    "state_decoder_hidden": (8,),
-    "precollect_frames": 0,
-}
-
-
-def _agent(seed: int = 0, **kw) -> VariBADAgent:
-    torch.manual_seed(seed)
-    return VariBADAgent(VariBADConfig(**{**TINY, **kw}), OBS, ACT, torch.Generator().manual_seed(seed))
-
-
-def _step(agent, obs, active=None):
-    e = obs.shape[0]
-    act = agent.act(obs, deterministic=False)
-    agent.observe(obs, act, np.ones(e, np.float32), obs + 0.1, np.ones(e, bool) if active is None else active)
-    return act
-
-
-def _trainer(env: str = "point-robot", **overrides):
-    cfg = resolve("varibad", env, budget="smoke", overrides={"schedule.num_iterations": 3, **overrides})
-    suite = make_suite(env, 0, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(0)
-    agent = get_method("varibad").build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
-    return cfg, suite, agent, make_trainer([cfg], [suite], agent)
-
-
-def _random_trials(n: int = 3, length: int = 6, seed: int = 0) -> TrialBatch:
-    g = torch.Generator().manual_seed(seed)
-    mask = torch.ones(n, length)
-    mask[1, 4:] = 0.0  # a shorter trial, padded
-    episode_end = torch.zeros(n, length)
-    episode_end[:, 2] = 1.0
-    act = torch.rand(n, length, ACT, generator=g) * 2 - 1
-    fields = {
-        "obs": torch.randn(n, length, OBS, generator=g) * mask[..., None],
-        "act": act * mask[..., None],
-        "raw_act": act * mask[..., None],
-        "rew": torch.randn(n, length, generator=g) * mask,
-        "next_obs": torch.randn(n, length, OBS, generator=g) * mask[..., None],
-        "terminated": torch.zeros(n, length),
-        "episode_end": episode_end * mask,
-        "mask": mask,
-    }
-    return TrialBatch(**{k: v[None] for k, v in fields.items()})  # one seed
 
 
 def test_belief_starts_at_the_learned_prior_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
-    agent = _agent()
+    agent = varibad_agent()
     agent.reset(3, torch.Generator().manual_seed(1))
     with torch.no_grad():
         prior_mu, prior_logvar = agent.encoder.posterior(torch.zeros(1, 1, agent.cfg.encoder_hidden))
@@ -96,13 +37,13 @@ def test_belief_starts_at_the_learned_prior_is_kept_across_episodes_and_reset_at
     torch.testing.assert_close(agent.logvar, prior_logvar.expand(1, 3, -1))
     obs = np.random.default_rng(0).normal(size=(3, OBS)).astype(np.float32)
     for _ in range(3):
-        _step(agent, obs)
+        act_and_observe(agent, obs)
     mu = agent.mu.clone()
     assert not torch.allclose(mu, prior_mu.expand(1, 3, -1))
     agent.end_episode(np.array([0, 1, 2]), infer=False)
     torch.testing.assert_close(agent.mu, mu)
     np.testing.assert_array_equal(agent.belief_mean(), mu[0].numpy())
-    _step(agent, obs, active=np.array([True, False, True]))
+    act_and_observe(agent, obs, active=np.array([True, False, True]))
     torch.testing.assert_close(agent.mu[0, 1], mu[0, 1])  # an inactive slot's belief does not move
     agent.reset(3, torch.Generator().manual_seed(1))
     torch.testing.assert_close(agent.mu, prior_mu.expand(1, 3, -1))
@@ -138,8 +79,8 @@ def test_subsample_picks_distinct_valid_indices_and_zero_weights_filler() -> Non
 
 
 def test_elbo_terms_match_a_hand_computation_over_every_posterior_and_every_transition() -> None:
-    agent = _agent(decode_state=True, subsample_elbos=None, subsample_decodes=None, tbptt_steps=None)
-    trials = _random_trials()
+    agent = varibad_agent(decode_state=True, subsample_elbos=None, subsample_decodes=None, tbptt_steps=None)
+    trials = random_trials()
     gen_state = agent.generators[0].get_state()
     terms = agent.vae_losses(trials)
     with torch.no_grad():
@@ -173,8 +114,8 @@ def test_elbo_terms_match_a_hand_computation_over_every_posterior_and_every_tran
 
 
 def test_subsampled_elbo_is_finite_and_tbptt_keeps_gradients_flowing() -> None:
-    agent = _agent(subsample_elbos=3, subsample_decodes=2, tbptt_steps=2)
-    terms = agent.vae_losses(_random_trials())
+    agent = varibad_agent(subsample_elbos=3, subsample_decodes=2, tbptt_steps=2)
+    terms = agent.vae_losses(random_trials())
     terms.total(agent.cfg).backward()
     assert all(torch.isfinite(t) for t in (terms.reward, terms.kl))
     assert agent.encoder.gru.weight_hh.grad.abs().sum() > 0
@@ -182,7 +123,7 @@ def test_subsampled_elbo_is_finite_and_tbptt_keeps_gradients_flowing() -> None:
 
 def test_no_policy_gradient_reaches_the_encoder() -> None:
     """PPO steps the policy only; the VAE steps the encoder and decoders only."""
-    cfg, suite, agent, trainer = _trainer(**{"algo.num_vae_updates": 0})
+    cfg, suite, agent, trainer = short_trainer("varibad", **{"algo.num_vae_updates": 0})
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
     enc = copy.deepcopy(agent.encoder.state_dict())
@@ -201,7 +142,7 @@ def test_no_policy_gradient_reaches_the_encoder() -> None:
 
 
 def test_policy_inputs_at_update_reproduce_the_acting_beliefs() -> None:
-    cfg, suite, agent, trainer = _trainer()
+    cfg, suite, agent, trainer = short_trainer("varibad")
     trainer.run_iteration(lambda: 0.0)  # non-trivial normalisers and weights
     trainer.vec.set_tasks(suite.train_tasks[:2])
     agent.reset(2, torch.Generator().manual_seed(3))
@@ -232,7 +173,7 @@ def test_dynamics_tasks_decode_states_and_reward_tasks_do_not() -> None:
 
 
 def test_precollection_delays_every_update() -> None:
-    cfg, suite, agent, trainer = _trainer(**{"algo.precollect_frames": 10_000})
+    cfg, suite, agent, trainer = short_trainer("varibad", **{"algo.precollect_frames": 10_000})
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
     before = copy.deepcopy(agent.state_dict()["nets"])
@@ -265,8 +206,8 @@ def _fifo(batches: list[TrialBatch], capacity: int) -> list[dict[str, torch.Tens
 @pytest.mark.parametrize("capacity", [4, 2, 100])
 def test_vae_buffer_keeps_the_most_recent_trials_in_fifo_slots(capacity: int) -> None:
     buffer = TrialBuffer(capacity)
-    batches = [_random_trials(seed=seed) for seed in range(3)]  # 3 trials each; capacity 2 < one batch
-    batches.append(_random_trials(n=3, length=4, seed=3))  # shorter trials into longer rows
+    batches = [random_trials(seed=seed) for seed in range(3)]  # 3 trials each; capacity 2 < one batch
+    batches.append(random_trials(n=3, length=4, seed=3))  # shorter trials into longer rows
     for batch in batches:
         buffer.add(batch)
     expected = _fifo(batches, capacity)
@@ -281,7 +222,7 @@ def test_vae_buffer_keeps_the_most_recent_trials_in_fifo_slots(capacity: int) ->
 
 def test_vae_batches_are_distinct_trials_padded_to_the_longest_stored() -> None:
     buffer = TrialBuffer(4)
-    batch = _random_trials(seed=0)  # lengths 6, 4, 6
+    batch = random_trials(seed=0)  # lengths 6, 4, 6
     buffer.add(batch)
     sample = buffer.sample(10, torch.Generator().manual_seed(0))
     assert sample.num_trials == 3 and sample.obs.shape[2] == 6
@@ -297,8 +238,8 @@ def test_vae_buffers_round_trip_alone_and_as_a_seed_axis() -> None:
     agent's checkpoint) unstack into each seed's exact buffer, its own trial length included."""
     buffers = [TrialBuffer(5), TrialBuffer(5)]
     for seed in range(2):
-        buffers[0].add(_random_trials(seed=seed))
-        buffers[1].add(_random_trials(length=4, seed=10 + seed))  # shorter trials: padded when stacked
+        buffers[0].add(random_trials(seed=seed))
+        buffers[1].add(random_trials(length=4, seed=10 + seed))  # shorter trials: padded when stacked
     clones = [TrialBuffer(5), TrialBuffer(5)]
     load_buffer_states(clones, copy.deepcopy(stack_buffer_states(buffers)))
     lone = TrialBuffer(5)
@@ -313,7 +254,7 @@ def test_vae_buffers_round_trip_alone_and_as_a_seed_axis() -> None:
 
 
 def test_contract_shapes_update_and_state_dict_round_trip() -> None:
-    cfg, suite, agent, trainer = _trainer()
+    cfg, suite, agent, trainer = short_trainer("varibad")
     assert isinstance(agent, OnPolicyAgent)
     assert agent.latent_dim == cfg.algo.latent_dim
     before = copy.deepcopy(agent.state_dict()["nets"])
@@ -322,7 +263,7 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
     after = agent.state_dict()["nets"]
     for net in ("encoder", "policy", "reward_decoder"):
         assert any(not torch.equal(before[net][k], v) for k, v in after[net].items()), net
-    clone = _trainer()[2]
+    clone = short_trainer("varibad")[2]
     clone.load_state_dict(copy.deepcopy(agent.state_dict()))
     assert len(clone.buffers[0]) == len(agent.buffers[0])
     obs = np.random.default_rng(3).normal(size=(4, OBS)).astype(np.float32)
@@ -342,7 +283,7 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
 @pytest.mark.parametrize("precollect_frames", [0, 10_000])
 def test_learn_reads_nothing_back_to_the_host(precollect_frames: int) -> None:
     overrides = {"schedule.num_tasks": 4, "algo.num_vae_updates": 2, "algo.precollect_frames": precollect_frames}
-    cfg, suite, agent, trainer = _trainer(**overrides)
+    cfg, suite, agent, trainer = short_trainer("varibad", **overrides)
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
     with host_reads() as calls:

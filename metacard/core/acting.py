@@ -1,7 +1,8 @@
 """The acting half of every set-encoder agent (PEARL, MetaCARD, SFC, CCM).
 
 It keeps, per task slot, the online context and the latent z the policy acts with, and
-implements the `MetaAgent` acting calls. Methods subclass it and add ``update``.
+implements the `MetaAgent` acting calls. Methods subclass it (this class alone: the learning side is
+composed from `metacard.core.pearl`, `metacard.core.sac` and `metacard.core.routing`) and add ``update``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,19 @@ from metacard.core.types import Belief, DataSpec, TransitionBatch
 
 M = TypeVar("M", bound=nn.Module)
 A = TypeVar("A", bound="SetEncoderAgent")
+
+
+def acting_networks(
+    encoder: EncoderConfig, hidden: tuple[int, ...], obs_dim: int, act_dim: int
+) -> tuple[ProductOfGaussiansEncoder, TanhGaussianPolicy]:
+    """q(z | c) and π(a | s, z) for one seed, on the CPU, initialised in this order (which fixes their weights)."""
+    net = ProductOfGaussiansEncoder(
+        context_dim(obs_dim, act_dim, encoder.use_next_obs),
+        encoder.latent_dim,
+        encoder.hidden,
+        encoder.information_bottleneck,
+    )
+    return net, TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim)
 
 
 class SetEncoderAgent:
@@ -53,15 +67,8 @@ class SetEncoderAgent:
         self.use_next_obs = encoder.use_next_obs
         self.generators = [generator]
         self.device = generator.device
-        self.encoder = self.on_device(
-            ProductOfGaussiansEncoder(
-                context_dim(obs_dim, act_dim, self.use_next_obs),
-                encoder.latent_dim,
-                encoder.hidden,
-                encoder.information_bottleneck,
-            )
-        )
-        self.policy = self.on_device(TanhGaussianPolicy(obs_dim + encoder.latent_dim, hidden, act_dim))
+        encoder_net, policy = acting_networks(encoder, hidden, obs_dim, act_dim)
+        self.encoder, self.policy = self.on_device(encoder_net), self.on_device(policy)
 
     @property
     def num_seeds(self) -> int:

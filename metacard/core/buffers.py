@@ -1,4 +1,6 @@
-"""Per-task replay storage on the run's device: one ring buffer per task, so tasks can never mix.
+"""Replay storage on the run's device: per-task transitions (SAC family) and whole trials (variBAD's VAE).
+
+`MultiTaskReplay`: one ring buffer per task, so tasks can never mix.
 
 All tasks share one tensor ``[tasks, allocated, F]`` on the device, a transition packed whole in a
 row of F = O + A + 1 + O + 1 floats (obs, act, rew, next_obs, terminated), so a sample never
@@ -6,16 +8,24 @@ crosses an episode boundary and a meta-batch is one gather: a gradient step copi
 between host and device (docs/device.md). Storage grows on demand (doubling, for all tasks together)
 up to ``capacity`` per task: PEARL's 1e6 per task would need tens of GB preallocated for 50 ML1
 goals. Sizes and write positions are kept on the host too, so no decision here reads the device.
+
+`TrialBuffer`: one seed's most recent trials, each a `TrialBatch` row [L, *] zero-padded after its end;
+`stack_buffer_states` / `load_buffer_states` checkpoint the K seeds' buffers as one state with a seed axis,
+`stack_trials` pads the seeds' sampled batches into one [K, n, L, *].
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+from torch.nn import functional as F
 
+from metacard.core.protocols import TrialBatch
 from metacard.core.types import TransitionBatch
 
 FIELDS = ("obs", "act", "rew", "next_obs", "terminated")
@@ -129,3 +139,148 @@ class MultiTaskReplay:
             self.storage[t, : len(r)] = r.to(self.device)
         self.sizes, self.ptrs = sizes.copy(), np.asarray(state["ptrs"], np.int64).copy()
         self._sizes_on_device.copy_(torch.from_numpy(self.sizes))
+
+
+class TrialBuffer:
+    """One seed's VAE buffer: the most recent ``capacity`` trials (FIFO) as device tensors [rows, L, *], L the
+    longest trial added so far (zero after each trial's end), with their lengths [rows] (long). Trials go in
+    and come out as one seed's `TrialBatch` ([1, n, L, *]).
+
+    Rows are allocated as trials arrive (doubling, up to ``capacity``). Trials go in as ring slices and
+    batches come out by indexing with a device permutation: adding and sampling read nothing back to
+    the host, so a sampled batch is padded to L rather than to its own longest trial (the same batch
+    wherever all trials have the same length: no early terminations).
+    """
+
+    FIELDS = tuple(f.name for f in dataclasses.fields(TrialBatch) if f.name != "mask")
+
+    def __init__(self, capacity: int, device: torch.device | str = "cpu") -> None:
+        self.capacity = capacity
+        self.device = torch.device(device)
+        self.storage: dict[str, Tensor] = {}
+        self.lengths = torch.zeros(0, dtype=torch.long, device=self.device)
+        self.size = 0  # trials held
+        self.next = 0  # slot the next trial overwrites once full
+        self.frames_added = torch.zeros((), dtype=torch.long, device=self.device)
+        """Real steps added so far, on the device (adding reads nothing back)."""
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def max_length(self) -> int:
+        """L: the longest trial added so far (0 when empty)."""
+        return next(iter(self.storage.values())).shape[1] if self.storage else 0
+
+    def _reserve(self, rows: int, like: TrialBatch) -> None:
+        """Room for ``rows`` trials as long as those of ``like``, keeping what is stored."""
+        have_rows, have_length, length = self.lengths.shape[0], self.max_length, like.mask.shape[-1]
+        if rows <= have_rows and length <= have_length:
+            return
+        new_rows = have_rows if rows <= have_rows else min(self.capacity, max(rows, 2 * have_rows))
+        new_length = max(length, have_length)
+        storage = {}
+        for f in self.FIELDS:
+            x = getattr(like, f)
+            storage[f] = torch.zeros(new_rows, new_length, *x.shape[3:], dtype=x.dtype, device=self.device)
+            if f in self.storage:
+                storage[f][:have_rows, :have_length] = self.storage[f]
+        self.storage = storage
+        lengths = torch.zeros(new_rows, dtype=torch.long, device=self.device)
+        lengths[:have_rows] = self.lengths
+        self.lengths = lengths
+
+    def add(self, batch: TrialBatch) -> None:
+        """The trials of one seed's ``batch`` [1, E, L]."""
+        e = batch.num_trials
+        keep = min(e, self.capacity)  # trials the batch itself pushes out never enter
+        self._reserve(min(self.capacity, self.size + keep), batch)
+        first, start = e - keep, (self.next + e - keep) % self.capacity
+        mask = batch.mask[0, first:]
+        for f in self.FIELDS:
+            x = getattr(batch, f)[0, first:]
+            self._put(self.storage[f], start, x * (mask if x.dim() == 2 else mask.unsqueeze(-1)))  # zero padding
+        self._put(self.lengths, start, mask.sum(1).long())
+        self.size = min(self.capacity, self.size + e)
+        self.next = (self.next + e) % self.capacity
+        self.frames_added = self.frames_added + batch.mask.sum().long()
+
+    def _put(self, dest: Tensor, start: int, x: Tensor) -> None:
+        """Rows ``start``, ``start + 1``, … (mod capacity) of ``dest`` := ``x`` (zero after its length):
+        at most two slice copies, no index tensor."""
+        head = min(x.shape[0], self.capacity - start)
+        for first, part in ((start, x[:head]), (0, x[head:])):
+            if part.shape[0] == 0:
+                continue
+            rows = dest[first : first + part.shape[0]]
+            if dest.dim() == 1:
+                rows.copy_(part)
+            else:
+                rows[:, : part.shape[1]] = part
+                rows[:, part.shape[1] :] = 0.0
+
+    def sample(self, num_trials: int, generator: torch.Generator) -> TrialBatch:
+        """``num_trials`` distinct trials (all of them if fewer are stored), padded to ``max_length``: [1, n, L]."""
+        picks = torch.randperm(self.size, generator=generator, device=self.device)[:num_trials]
+        fields = {f: self.storage[f][picks][None] for f in self.FIELDS}
+        steps = torch.arange(self.max_length, device=self.device)
+        return TrialBatch(**fields, mask=(steps < self.lengths[picks].unsqueeze(1)).float()[None])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "storage": {f: t[: self.size] for f, t in self.storage.items()},
+            "lengths": self.lengths[: self.size],
+            "next": self.next,
+            "frames_added": self.frames_added.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Accepts CPU tensors (checkpoints load onto the CPU)."""
+        self.storage = {f: t.to(self.device, copy=True) for f, t in state["storage"].items()}
+        self.lengths = state["lengths"].to(self.device, copy=True)
+        self.size = self.lengths.shape[0]
+        self.next = int(state["next"])
+        self.frames_added = torch.as_tensor(state["frames_added"], dtype=torch.long).to(self.device, copy=True)
+
+
+def stack_buffer_states(buffers: Sequence[TrialBuffer]) -> dict[str, Any]:
+    """The seeds' buffer states with a leading seed axis (what `metacard.core.seeds.split_state` slices):
+    storage zero-padded to the longest seed's L, each seed's own L kept in ``max_length`` [K]."""
+    states = [b.state_dict() for b in buffers]
+    longest = max(b.max_length for b in buffers)
+
+    def pad(x: Tensor) -> Tensor:  # [n, L_k, *] -> [n, longest, *]
+        return F.pad(x, (0, 0) * (x.dim() - 2) + (0, longest - x.shape[1]))
+
+    fields = states[0]["storage"].keys()
+    return {
+        "storage": {f: torch.stack([pad(st["storage"][f]) for st in states]) for f in fields},
+        "lengths": torch.stack([st["lengths"] for st in states]),
+        "max_length": torch.as_tensor([b.max_length for b in buffers]),
+        "frames_added": torch.stack([st["frames_added"] for st in states]),
+        "next": states[0]["next"],  # every seed adds as many trials per iteration
+    }
+
+
+def load_buffer_states(buffers: Sequence[TrialBuffer], state: dict[str, Any]) -> None:
+    """The inverse of `stack_buffer_states`: seed k's buffer is exactly the one it checkpointed."""
+    for k, b in enumerate(buffers):
+        length = int(state["max_length"][k])
+        b.load_state_dict(
+            {
+                "storage": {f: t[k, :, :length] for f, t in state["storage"].items()},
+                "lengths": state["lengths"][k],
+                "next": state["next"],
+                "frames_added": state["frames_added"][k],
+            }
+        )
+
+
+def stack_trials(batches: Sequence[TrialBatch]) -> TrialBatch:
+    """The seeds' batches [1, n, L_k, *] as one [K, n, L, *], zero-padded to the longest L (mask 0 there)."""
+    longest = max(b.mask.shape[-1] for b in batches)
+
+    def pad(x: Tensor) -> Tensor:
+        return F.pad(x, (0, 0) * (x.dim() - 3) + (0, longest - x.shape[2]))
+
+    return TrialBatch(*(torch.cat([pad(getattr(b, f)) for b in batches]) for f in TrialBatch.__dataclass_fields__))

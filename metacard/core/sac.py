@@ -11,6 +11,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from metacard.core.config import SACConfig
 from metacard.core.nets import PolicyOutput
 
 
@@ -70,3 +71,9 @@ class Temperature(nn.Module):
         if not self.learn:
             return log_prob.new_zeros(log_prob.shape[0])
         return temperature_loss(self.log_alpha, log_prob, self.target_entropy)
+
+
+def sac_temperature(sac: SACConfig, act_dim: int) -> Temperature:
+    """The config's α_SAC for a [act_dim] action space; the entropy target defaults to −|A| (Haarnoja et al. 2018b)."""
+    target_entropy = -float(act_dim) if sac.target_entropy is None else sac.target_entropy
+    return Temperature(sac.init_temperature, sac.learn_temperature, target_entropy)

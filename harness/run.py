@@ -205,13 +205,38 @@ def _lock(cfg: RunConfig, opts: RunOptions) -> FileLock:
     return lock
 
 
+@dataclass(frozen=True)
+class Resume:
+    """A checkpoint to resume: its `checkpoint.Meta` (run id, iteration, ...) and the state of one seed."""
+
+    meta: checkpoint.Meta
+    state: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class SeedJob:
+    """One seed of a training batch: its place in the caller's order, config, tracker, checkpoint path and the
+    checkpoint it resumes (None: a new MLflow run)."""
+
+    index: int
+    cfg: RunConfig
+    tracker: Tracker
+    path: Path
+    resume: Resume | None
+
+    @property
+    def iteration(self) -> int:
+        """The iteration the seed starts from: its checkpoint's, or 0."""
+        return 0 if self.resume is None else self.resume.meta.iteration
+
+
 def _run_locked(
     cfgs: list[RunConfig], index: list[int], opts: RunOptions, trackers: list[Tracker], device: torch.device
 ) -> dict[int, RunOutcome]:
     """Train the seeds whose locks we hold: every refusal (a foreign checkpoint, another experiment) happens
     for all seeds before any is changed; then one batch per resume iteration."""
     outcomes: dict[int, RunOutcome] = {}
-    found: dict[int, tuple[checkpoint.Meta, dict[str, Any]] | None] = {}
+    jobs: list[SeedJob] = []
     for i, c, tracker in zip(index, cfgs, trackers, strict=True):
         # re-checked under the lock: the process that held it may just have finished this config
         if not opts.fresh and (done := tracker.find_finished(c.config_hash)):
@@ -222,92 +247,127 @@ def _run_locked(
         if isinstance(got, str):
             outcomes[i] = RunOutcome(got, "reused", {})
         else:
-            found[i] = got
-    groups: dict[int, list[int]] = {}
-    for i, got in found.items():
-        groups.setdefault(0 if got is None else got[0].iteration, []).append(i)
-    by_index = dict(zip(index, zip(cfgs, trackers, strict=True), strict=True))
-    for _, members in sorted(groups.items()):
-        batch = [(i, *by_index[i], found[i]) for i in members]
+            jobs.append(SeedJob(i, c, tracker, path, got))
+    for batch in _batches_by_iteration(jobs):
         outcomes.update(_train_batch(batch, opts, device))
     return outcomes
 
 
-def _train_batch(
-    batch: list[tuple[int, RunConfig, Tracker, tuple[checkpoint.Meta, dict[str, Any]] | None]],
-    opts: RunOptions,
-    device: torch.device,
-) -> dict[int, RunOutcome]:
+def _batches_by_iteration(jobs: list[SeedJob]) -> list[list[SeedJob]]:
+    """The seeds grouped by the iteration they start from, in iteration order (seeds killed together resume
+    together); each group in the order of ``jobs``."""
+    groups: dict[int, list[SeedJob]] = {}
+    for job in jobs:
+        groups.setdefault(job.iteration, []).append(job)
+    return [groups[iteration] for iteration in sorted(groups)]
+
+
+def _train_batch(jobs: list[SeedJob], opts: RunOptions, device: torch.device) -> dict[int, RunOutcome]:
     """Build one agent for the batch's seeds, resume or start each seed's MLflow run, train all together."""
-    cfgs = [c for _, c, _, _ in batch]
-    trackers = [t for _, _, t, _ in batch]
-    paths = [run_folder(c, opts) / checkpoint.FILE_NAME for c in cfgs]
-    cfg = cfgs[0]
-    if opts.progress:  # building an ML1 suite, its env workers and the agent takes ~10-25 s before the first bar
-        label = SUITE_LABELS[suite_kind(cfg.env)]
-        seeds = "seed " + " ".join(str(c.seed) for c in cfgs)
-        print(
-            f"harness: building {cfg.env} ({label}) and the {cfg.method} agent, {seeds} …", file=sys.stderr, flush=True
-        )
+    cfgs = [job.cfg for job in jobs]
+    if opts.progress:
+        _announce_build(cfgs)
     trainer = build_trainer(cfgs, device)
     started: list[Tracker] = []
     try:
-        fresh = trainer.state_dicts()
-        states = [fresh[k] if got is None else got[1] for k, (_, _, _, got) in enumerate(batch)]
-        try:
-            trainer.load_state_dicts(states)
-        except Exception as e:  # noqa: BLE001 - shapes or keys of another code version
-            reasons = []
-            for (_, _c, tracker, got), path in zip(batch, paths, strict=True):
-                if got is not None:
-                    reasons.append(
-                        f"checkpoint {path} does not fit this code version: {type(e).__name__}: {_first_line(e)}"
-                    )
-                    tracker.end(got[0].run_id, "KILLED", reasons[-1])
-            more = f" (and {len(reasons) - 1} more seed(s))" if len(reasons) > 1 else ""
-            raise CheckpointError(f"{reasons[0]}{more}; the run stays KILLED; rerun with --fresh") from None
-        for (_, c, tracker, got), path in zip(batch, paths, strict=True):
-            if got is not None:
-                tracker.resume(got[0].run_id)
-                tracker.set_tags(_device_tags(device, c))  # the device it resumed on (may differ from the first)
-            else:
-                _end_orphans(tracker, c, path)
-                tags = {**_tags(c), **_device_tags(device, c), CHECKPOINT_TAG: str(path.resolve()), **opts.tags}
-                tracker.start(run_name(c), tags, {**c.params(), "device": str(device)})
-            started.append(tracker)
-        # iteration 0 before any training: a kill from here on leaves a resumable run, never an orphan
-        _save_all(cfgs, trackers, trainer, paths, only=[got is None for *_, got in batch])
-        for _, c, tracker, got in batch:
-            if got is None:
-                tracker.log_dict(json.loads(to_json(c)), "config.json")
-        metrics = _train(cfgs, opts, trainer, trackers, paths, sum(int(st["env_steps"]) for st in states))
+        states = _restore(trainer, jobs)
+        for job in jobs:
+            _open_run(job, opts, device)
+            started.append(job.tracker)
+        _save_first_checkpoints(jobs, trainer)
+        metrics = _train(jobs, opts, trainer, sum(int(st["env_steps"]) for st in states))
     except TrackingError:
         raise  # no tracker.end: the server is failing; the checkpoint predates the iteration that failed to log
-    except KeyboardInterrupt:
-        for tracker in started:
-            tracker.end(tracker.run_id, "KILLED", "interrupted (SIGINT); rerun the same command to resume")
-        raise
-    except CheckpointError as e:
-        for tracker in started:  # e.g. a full or read-only checkpoint folder: resumable later
-            tracker.end(tracker.run_id, "KILLED", str(e))
-        raise
-    except Exception as e:
-        for tracker in started:
-            tracker.end(tracker.run_id, "FAILED", f"{type(e).__name__}: {_first_line(e)}")
+    except (KeyboardInterrupt, Exception) as e:
+        _end_started(started, e)
         raise
     finally:
         trainer.close()
+    return _finish(jobs, metrics)
+
+
+def _announce_build(cfgs: list[RunConfig]) -> None:
+    """One line before the first bar: building an ML1 suite, its env workers and the agent takes ~10-25 s."""
+    cfg = cfgs[0]
+    label = SUITE_LABELS[suite_kind(cfg.env)]
+    seeds = "seed " + " ".join(str(c.seed) for c in cfgs)
+    print(f"harness: building {cfg.env} ({label}) and the {cfg.method} agent, {seeds} …", file=sys.stderr, flush=True)
+
+
+def _restore(trainer: Trainer, jobs: list[SeedJob]) -> list[dict[str, Any]]:
+    """Load each seed's checkpoint, or its fresh state, into ``trainer``; the states loaded, in seed order."""
+    fresh = trainer.state_dicts()
+    states = [fresh[k] if job.resume is None else job.resume.state for k, job in enumerate(jobs)]
+    try:
+        trainer.load_state_dicts(states)
+    except Exception as e:  # noqa: BLE001 - shapes or keys of another code version
+        raise _misfit(jobs, e) from None
+    return states
+
+
+def _misfit(jobs: list[SeedJob], error: Exception) -> CheckpointError:
+    """End every resumed seed's run KILLED, with why its checkpoint does not fit this code; the error naming the
+    first of them."""
+    reasons = []
+    for job in jobs:
+        if job.resume is not None:
+            reasons.append(
+                f"checkpoint {job.path} does not fit this code version: {type(error).__name__}: {_first_line(error)}"
+            )
+            job.tracker.end(job.resume.meta.run_id, "KILLED", reasons[-1])
+    more = f" (and {len(reasons) - 1} more seed(s))" if len(reasons) > 1 else ""
+    return CheckpointError(f"{reasons[0]}{more}; the run stays KILLED; rerun with --fresh")
+
+
+def _open_run(job: SeedJob, opts: RunOptions, device: torch.device) -> None:
+    """Continue the seed's MLflow run; or end its orphans and start a new one."""
+    tracker, cfg = job.tracker, job.cfg
+    if job.resume is not None:
+        tracker.resume(job.resume.meta.run_id)
+        tracker.set_tags(_device_tags(device, cfg))  # the device it resumed on (may differ from the first)
+        return
+    _end_orphans(tracker, cfg, job.path)
+    tags = {**_tags(cfg), **_device_tags(device, cfg), CHECKPOINT_TAG: str(job.path.resolve()), **opts.tags}
+    tracker.start(run_name(cfg), tags, {**cfg.params(), "device": str(device)})
+
+
+def _save_first_checkpoints(jobs: list[SeedJob], trainer: Trainer) -> None:
+    """Iteration 0 of every new run before any training (a kill from here on leaves a resumable run, never an
+    orphan), then its ``config.json``."""
+    _save_all(jobs, trainer, only=[job.resume is None for job in jobs])
+    for job in jobs:
+        if job.resume is None:
+            job.tracker.log_dict(json.loads(to_json(job.cfg)), "config.json")
+
+
+def _end_started(trackers: list[Tracker], error: BaseException) -> None:
+    """End the runs already started or resumed with the status and reason that ``error`` calls for."""
+    status, reason = _end_status(error)
+    for tracker in trackers:
+        tracker.end(tracker.run_id, status, reason)
+
+
+def _end_status(error: BaseException) -> tuple[str, str]:
+    """KILLED, resumable by rerunning the same command, after an interrupt or a checkpoint error (e.g. a full or
+    read-only checkpoint folder); FAILED after anything else."""
+    if isinstance(error, KeyboardInterrupt):
+        return "KILLED", "interrupted (SIGINT); rerun the same command to resume"
+    if isinstance(error, CheckpointError):
+        return "KILLED", str(error)
+    return "FAILED", f"{type(error).__name__}: {_first_line(error)}"
+
+
+def _finish(jobs: list[SeedJob], metrics: list[dict[str, float]]) -> dict[int, RunOutcome]:
+    """Log each seed's last checkpoint as an artifact and end its run FINISHED; the outcomes by the caller's index."""
     out = {}
-    for (i, _, tracker, got), path, m in zip(batch, paths, metrics, strict=True):
-        tracker.log_artifact(path, "checkpoints")
-        tracker.finish("FINISHED")
-        out[i] = RunOutcome(tracker.run_id, "finished" if got is None else "resumed-finished", m)
+    for job, m in zip(jobs, metrics, strict=True):
+        job.tracker.log_artifact(job.path, "checkpoints")
+        job.tracker.finish("FINISHED")
+        out[job.index] = RunOutcome(job.tracker.run_id, "finished" if job.resume is None else "resumed-finished", m)
     return out
 
 
-def _checked_checkpoint(
-    cfg: RunConfig, tracker: Tracker, path: Path
-) -> tuple[checkpoint.Meta, dict[str, Any]] | str | None:
+def _checked_checkpoint(cfg: RunConfig, tracker: Tracker, path: Path) -> Resume | str | None:
     """The checkpoint to resume, the id of its run if that FINISHED, or None if its run was deleted.
 
     Every refusal happens before anything is changed (checkpoint and MLflow run untouched).
@@ -332,7 +392,7 @@ def _checked_checkpoint(
         return meta.run_id
     if status == "RUNNING":  # we hold its lock, so the process that ran it is dead
         tracker.end(meta.run_id, "KILLED", f"its process died (lock free); resumed by {_me()}")
-    return meta, state
+    return Resume(meta, state)
 
 
 def _end_orphans(tracker: Tracker, cfg: RunConfig, ckpt_path: Path) -> None:
@@ -343,14 +403,12 @@ def _end_orphans(tracker: Tracker, cfg: RunConfig, ckpt_path: Path) -> None:
             tracker.end(orphan.info.run_id, "KILLED", f"killed before its first checkpoint; superseded by {_me()}")
 
 
-def _save_all(
-    cfgs: list[RunConfig], trackers: list[Tracker], trainer: Trainer, paths: list[Path], only: list[bool] | None = None
-) -> None:
+def _save_all(jobs: list[SeedJob], trainer: Trainer, only: list[bool] | None = None) -> None:
     """Each seed's checkpoint (or those ``only`` marks), from one read of the batched agent's state."""
     for k, state in enumerate(trainer.state_dicts()):
         if only is not None and not only[k]:
             continue
-        tracker, cfg = trackers[k], cfgs[k]
+        tracker, cfg = jobs[k].tracker, jobs[k].cfg
         assert tracker.run_id is not None
         meta = checkpoint.Meta(
             tracker.run_id,
@@ -360,7 +418,7 @@ def _save_all(
             trainer.iteration,
             state["env_steps"],
         )
-        checkpoint.save(paths[k], meta, state)
+        checkpoint.save(jobs[k].path, meta, state)
 
 
 def _me() -> str:
@@ -372,28 +430,12 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else ""
 
 
-def _train(
-    cfgs: list[RunConfig],
-    opts: RunOptions,
-    trainer: Trainer,
-    trackers: list[Tracker],
-    paths: list[Path],
-    env_steps: int,
-) -> list[dict[str, float]]:
+def _train(jobs: list[SeedJob], opts: RunOptions, trainer: Trainer, env_steps: int) -> list[dict[str, float]]:
     """Iterate to the end from ``env_steps`` (all seeds' so far); log every seed's metrics to its own run;
     the last metrics per seed."""
-    cfg, sch, k = cfgs[0], cfgs[0].schedule, len(cfgs)
-    seeds = f" seed {cfg.seed}" if k == 1 else f" seeds {','.join(str(c.seed) for c in cfgs)}"
-    bar = tqdm(
-        total=trainer.total_env_steps() * k,
-        initial=env_steps,
-        unit="step",
-        disable=not opts.progress,
-        file=sys.stderr,
-        dynamic_ncols=True,
-        desc=f"{cfg.method} {cfg.env}" + ("" if k == 1 else seeds),
-    )
-    last: list[dict[str, float]] = [{} for _ in cfgs]
+    sch = jobs[0].cfg.schedule
+    bar = _progress_bar([job.cfg for job in jobs], opts, trainer, env_steps)
+    last: list[dict[str, float]] = [{} for _ in jobs]
     try:
         while trainer.iteration < sch.num_iterations:
             wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -402,31 +444,58 @@ def _train(
                 "time/iteration_s": time.perf_counter() - wall0,
                 "time/iteration_cpu_s": time.process_time() - cpu0,
             }
-            for tracker, log, seen in zip(trackers, logs, last, strict=True):
-                log.metrics.update(spent)  # the batch's wall and process-CPU time: K batched seeds share them
-                tracker.log_metrics(log.metrics, log.env_steps)
-                seen.update(log.metrics)
-                if log.evals:
-                    _log_latents(tracker, log)
-                if opts.on_iteration is not None:
-                    opts.on_iteration(log)
+            _log_iteration(jobs, logs, last, spent, opts)
             iteration = logs[0].iteration
             if iteration % sch.checkpoint_every == 0 or iteration == sch.num_iterations:
-                _save_all(cfgs, trackers, trainer, paths)
+                _save_all(jobs, trainer)
             bar.update(sum(log.env_steps for log in logs) - bar.n)
-            ev = {
-                kk.split("/")[1]: v
-                for kk, v in last[0].items()
-                if kk.endswith("/success_rate") and kk.startswith("eval/")
-            }
-            bar.set_postfix(
-                it=f"{iteration}/{sch.num_iterations}",
-                **{f"{kk}_succ": f"{v:.2f}" for kk, v in ev.items()},
-                test_ret=f"{last[0].get('eval/test/return', float('nan')):.1f}",
-            )
+            bar.set_postfix(**_bar_postfix(last[0], iteration, sch.num_iterations))
     finally:
         bar.close()  # before a failure's one line (harness/cli.py), which then starts a line of its own
     return last
+
+
+def _progress_bar(cfgs: list[RunConfig], opts: RunOptions, trainer: Trainer, env_steps: int) -> tqdm:
+    """The env-step bar of all seeds together, from ``env_steps``; disabled without ``opts.progress``."""
+    cfg, k = cfgs[0], len(cfgs)
+    seeds = f" seed {cfg.seed}" if k == 1 else f" seeds {','.join(str(c.seed) for c in cfgs)}"
+    return tqdm(
+        total=trainer.total_env_steps() * k,
+        initial=env_steps,
+        unit="step",
+        disable=not opts.progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        desc=f"{cfg.method} {cfg.env}" + ("" if k == 1 else seeds),
+    )
+
+
+def _log_iteration(
+    jobs: list[SeedJob],
+    logs: list[IterationLog],
+    last: list[dict[str, float]],
+    spent: dict[str, float],
+    opts: RunOptions,
+) -> None:
+    """Every seed's metrics of one iteration to its own run (and into its ``last``), latents where it evaluated."""
+    for job, log, seen in zip(jobs, logs, last, strict=True):
+        log.metrics.update(spent)  # the batch's wall and process-CPU time: K batched seeds share them
+        job.tracker.log_metrics(log.metrics, log.env_steps)
+        seen.update(log.metrics)
+        if log.evals:
+            _log_latents(job.tracker, log)
+        if opts.on_iteration is not None:
+            opts.on_iteration(log)
+
+
+def _bar_postfix(metrics: dict[str, float], iteration: int, num_iterations: int) -> dict[str, str]:
+    """The bar's iteration, success rate per evaluated split and test return, from the first seed's metrics."""
+    ev = {k.split("/")[1]: v for k, v in metrics.items() if k.endswith("/success_rate") and k.startswith("eval/")}
+    return {
+        "it": f"{iteration}/{num_iterations}",
+        **{f"{k}_succ": f"{v:.2f}" for k, v in ev.items()},
+        "test_ret": f"{metrics.get('eval/test/return', float('nan')):.1f}",
+    }
 
 
 def _log_latents(tracker: Tracker, log: IterationLog) -> None:

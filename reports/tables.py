@@ -331,17 +331,53 @@ def build_aggregate(
     """
     envs = _select_envs(frame, envs)
     frame = frame[frame["env"].isin(envs)]
+    spec = _aggregate_score(frame, envs)
+    require_unique_cells(frame)
+    row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
+    with_reference = reference in row_keys
+    matrices, notes = _score_matrices(frame, envs, spec, row_keys)
+    columns = _iqm_columns(matrices, row_keys, reps, alpha, seed, decimals)
+    groups = [f"IQM {spec.unit}"]
+    if with_reference:
+        columns += _improvement_columns(matrices, row_keys, reference, reps, alpha, seed, decimals)
+        groups.append(f"P({method_label(*reference)} > row)")
+    rows = tuple(
+        Row(method_label(method, variant), tuple(column[r] for column in columns))
+        for r, (method, variant) in enumerate(row_keys)
+    )
+    return Table(
+        caption=_aggregate_caption(envs, reps, alpha, seed, decimals),
+        label="tab:aggregate-" + "-".join(envs),
+        row_header="Method",
+        groups=tuple(groups),
+        subcolumns=SUBCOLUMNS,
+        rows=rows,
+        notes=tuple(notes),
+    )
+
+
+Matrices = dict[tuple[str, str, str], np.ndarray]
+"""Score matrices [S, T] (seeds × envs, scaled for display) by (method, variant, split)."""
+
+
+def _aggregate_score(frame: pd.DataFrame, envs: Sequence[str]) -> ScoreSpec:
+    """The one score of ``envs``; raises where they are scored differently, or are several return-scored envs."""
     specs = set(env_scores(frame, envs).values())
     if len(specs) != 1:
         raise ReportInputError(f"envs {envs} are scored differently; aggregate one suite at a time")
     (spec,) = specs
     if spec.metric == "return" and len(envs) > 1:
         raise ReportInputError(f"returns of {envs} are not comparable across envs; aggregate one env at a time")
-    require_unique_cells(frame)
-    row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
-    with_reference = reference in row_keys
+    return spec
+
+
+def _score_matrices(
+    frame: pd.DataFrame, envs: Sequence[str], spec: ScoreSpec, row_keys: Sequence[tuple[str, str]]
+) -> tuple[Matrices, list[str]]:
+    """Every row's complete score matrix per split, and a note per row and split whose matrix is incomplete
+    (one note per row where both splits lack the same cells)."""
+    matrices: Matrices = {}
     notes = []
-    matrices: dict[tuple[str, str, str], np.ndarray] = {}  # (method, variant, split) -> [S, T]
     for method, variant in row_keys:
         failed = {}  # split -> why its score matrix is incomplete
         for split in SPLITS:
@@ -356,7 +392,14 @@ def build_aggregate(
             notes.append(f"{label}: {generic.pop()}")  # both splits lack the same cells: one note
         else:
             notes.extend(f"{label} ({split}): {message}" for split, message in failed.items())
-    iqm_columns = []
+    return matrices, notes
+
+
+def _iqm_columns(
+    matrices: Matrices, row_keys: Sequence[tuple[str, str]], reps: int, alpha: float, seed: int, decimals: int
+) -> list[list[Cell]]:
+    """One column per split: each row's IQM with its stratified-bootstrap CI, the best in bold (`_mark_best`)."""
+    columns = []
     for split in SPLITS:
         column = []
         for method, variant in row_keys:
@@ -367,9 +410,23 @@ def build_aggregate(
             point = iqm(matrix)
             low, high = stratified_bootstrap_ci(matrix, iqm, reps, alpha, seed)
             column.append(Cell(_interval_text(point, low, high, decimals), point))
-        iqm_columns.append(_mark_best(column, decimals))
-    poi_columns = []
-    for split in SPLITS if with_reference else ():
+        columns.append(_mark_best(column, decimals))
+    return columns
+
+
+def _improvement_columns(
+    matrices: Matrices,
+    row_keys: Sequence[tuple[str, str]],
+    reference: tuple[str, str],
+    reps: int,
+    alpha: float,
+    seed: int,
+    decimals: int,
+) -> list[list[Cell]]:
+    """One column per split: the probability that ``reference`` improves on each row, with its CI
+    (``MISSING`` in the reference's own row and where either matrix is incomplete)."""
+    columns = []
+    for split in SPLITS:
         x = matrices.get((*reference, split))
         column = []
         for method, variant in row_keys:
@@ -379,27 +436,14 @@ def build_aggregate(
                 continue
             low, high = probability_of_improvement_ci(x, y, reps, alpha, seed)
             column.append(Cell(_interval_text(probability_of_improvement(x, y), low, high, decimals)))
-        poi_columns.append(column)
-    columns = iqm_columns + poi_columns
-    rows = tuple(
-        Row(method_label(method, variant), tuple(column[r] for column in columns))
-        for r, (method, variant) in enumerate(row_keys)
-    )
-    groups = [f"IQM {spec.unit}"]
-    if with_reference:
-        groups.append(f"P({method_label(*reference)} > row)")
+        columns.append(column)
+    return columns
+
+
+def _aggregate_caption(envs: Sequence[str], reps: int, alpha: float, seed: int, decimals: int) -> str:
     confidence = f"{100 * (1 - alpha):g}%"
-    caption = (
+    return (
         f"Aggregate over {', '.join(env_label(env) for env in envs)}: interquartile mean over seeds × envs "
         f"and probability of improvement (rliable), each with a {confidence} stratified-bootstrap "
         f"percentile CI ({reps} resamples, seed {seed}); {tie_rule(decimals).replace('mean', 'IQM')}."
-    )
-    return Table(
-        caption=caption,
-        label="tab:aggregate-" + "-".join(envs),
-        row_header="Method",
-        groups=tuple(groups),
-        subcolumns=SUBCOLUMNS,
-        rows=rows,
-        notes=tuple(notes),
     )

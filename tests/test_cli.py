@@ -10,15 +10,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from harness.cli import main
+from tests.helpers import one_line_error
 
 BASE = ["run", "--method", "pearl", "--env", "point-robot", "--no-progress"]
-
-
-def _err(capsys, argv: list[str]) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "Traceback" not in err
-    return err
 
 
 @pytest.mark.parametrize(
@@ -37,11 +31,11 @@ def _err(capsys, argv: list[str]) -> str:
     ],
 )
 def test_bad_names_and_values_are_refused(capsys, argv: list[str], needle: str) -> None:
-    assert needle in _err(capsys, argv)
+    assert needle in one_line_error(capsys, argv)
 
 
 def test_unreachable_tracking_server(capsys, tmp_path: Path) -> None:
-    err = _err(capsys, [*BASE, "--tracking-uri", "http://127.0.0.1:9", "--checkpoint-dir", str(tmp_path)])
+    err = one_line_error(capsys, [*BASE, "--tracking-uri", "http://127.0.0.1:9", "--checkpoint-dir", str(tmp_path)])
     assert "cannot reach MLflow tracking server at http://127.0.0.1:9" in err
 
 
@@ -60,7 +54,7 @@ def test_corrupt_checkpoint_is_refused_unless_its_run_finished(capsys, mlflow_ur
     bad = tmp_path / "ck" / "metacard-bench" / unfinished / "checkpoint.pt"
     bad.parent.mkdir()
     bad.write_bytes(b"not a checkpoint")
-    err = _err(capsys, [*argv, "--set", "schedule.num_iterations=3"])
+    err = one_line_error(capsys, [*argv, "--set", "schedule.num_iterations=3"])
     assert err.startswith("harness: error: corrupt checkpoint") and "--fresh" in err
     assert bad.read_bytes() == b"not a checkpoint"
     client = MlflowClient(mlflow_uri)

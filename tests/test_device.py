@@ -19,23 +19,18 @@ import torch
 from harness.cli import main
 from harness.config.registry import get_method, method_names
 from harness.config.run_config import resolve
-from harness.suites import make_suite
-from harness.training.trainer import make_trainer
+from harness.training.trainer import Trainer
 from metacard.core.device import add_stats, autocast, fetch_means, resolve_device, restore_generator
-from metacard.core.seeding import seed_torch_init, torch_stream
+from metacard.core.seeding import torch_stream
 from tests.device_checks import default_device_meta, host_reads
+from tests.helpers import smoke_trainer
 
 METHODS = method_names()
 
 
-def _trainer(method: str, env: str = "point-robot", **overrides):
-    cfg = resolve(method, env, budget="smoke", overrides={"schedule.eval_every": 1, **overrides})
-    suite = make_suite(env, 0, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(0)
-    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train", "cpu"))
-    probe.close()
-    return make_trainer([cfg], [suite], agent)
+def _trainer(method: str, env: str = "point-robot", **overrides: object) -> Trainer:
+    """`smoke_trainer`'s loop, evaluating every iteration."""
+    return smoke_trainer(method, env, overrides={"schedule.eval_every": 1, **overrides}).trainer
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -15,28 +15,21 @@ from mlflow.tracking import MlflowClient
 
 from harness.cli import main
 from harness.config.budgets import schedule_for
-from harness.config.registry import get_method
 from harness.config.run_config import resolve
 from harness.store import checkpoint
-from harness.suites import make_suite
 from harness.training.collect import Episode, Rollout
 from harness.training.onpolicy import TORCH_STREAMS, OnPolicySchedule, trials_from_rollout
-from harness.training.trainer import make_trainer
+from harness.training.trainer import Trainer
 from metacard.core.device import fetch_means
-from metacard.core.seeding import seed_torch_init, torch_stream
 from tests.device_checks import count_host_copies, host_reads
+from tests.helpers import smoke_trainer
 
 METHODS = ("rl2", "varibad")
 
 
-def _build(method: str, env: str = "point-robot", seed: int = 0, **overrides):
-    cfg = resolve(method, env, seed, "smoke", overrides={"schedule.num_iterations": 3, **overrides})
-    suite = make_suite(env, seed, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(seed)
-    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(seed, "train"))
-    probe.close()
-    return make_trainer([cfg], [suite], agent)
+def _build(method: str, env: str = "point-robot", seed: int = 0, **overrides: object) -> Trainer:
+    """`smoke_trainer`'s loop, for three iterations."""
+    return smoke_trainer(method, env, seed=seed, overrides={"schedule.num_iterations": 3, **overrides}).trainer
 
 
 def _metrics(log) -> dict[str, float]:

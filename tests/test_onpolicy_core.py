@@ -17,10 +17,7 @@ import baselines.varibad
 from baselines.ppo import PPOConfig, PPOLosses, gae, normalize, ppo_losses, previous_step
 from baselines.varibad import ELBOTerms, VariBADConfig
 from metacard.core.protocols import TrialBatch
-from tests.test_rl2 import _agent as rl2_agent
-from tests.test_sac_core import Spy
-from tests.test_varibad import TINY, _random_trials
-from tests.test_varibad import _agent as varibad_agent
+from tests.helpers import VARIBAD_TINY, Spy, random_trials, rl2_agent, varibad_agent
 
 OBS, ACT = 2, 2
 
@@ -237,7 +234,7 @@ def test_each_elbo_term_trains_the_encoder_and_only_its_own_decoder() -> None:
         "state_decoder": agent.state_decoder,
         "policy": agent.policy,
     }
-    terms = agent.vae_losses(_random_trials())
+    terms = agent.vae_losses(random_trials())
     want = {
         "reward": {"encoder", "reward_decoder"},  # (r̂(s, a, s', m) − r)²
         "state": {"encoder", "state_decoder"},  # (ŝ'(s, a, m) − s')²
@@ -254,6 +251,6 @@ def test_each_elbo_term_trains_the_encoder_and_only_its_own_decoder() -> None:
 
 
 def test_elbo_total_weights_each_term_by_its_own_coefficient() -> None:
-    cfg = VariBADConfig(**{**TINY, "reward_loss_coef": 2.0, "state_loss_coef": 3.0, "kl_weight": 0.5})
+    cfg = VariBADConfig(**{**VARIBAD_TINY, "reward_loss_coef": 2.0, "state_loss_coef": 3.0, "kl_weight": 0.5})
     terms = ELBOTerms(reward=t([1.0]), state=t([10.0]), kl=t([100.0]))
     torch.testing.assert_close(terms.total(cfg), t([2.0 + 30.0 + 50.0]))

@@ -19,6 +19,7 @@ from harness.config.run_config import resolve
 from harness.suites import SuiteOptions, make_suite, suite_kind
 from harness.suites.mujoco import FAMILIES
 from metacard.core.config import flatten
+from tests.helpers import ccm_agent, train_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCUMENTED = ("pearl", "sfc", "ccm", "rl2", "varibad")
@@ -214,12 +215,10 @@ def test_ppo_learning_rate_anneals_linearly_per_update(method: str) -> None:
 
 @pytest.mark.parametrize(("mode", "w_moves"), [("always", True), ("pretrain-only", False)])
 def test_ccm_infonce_trains_w_after_pretraining_only_when_always(mode: str, w_moves: bool) -> None:
-    from tests.test_ccm import _agent, _train_batch
-
-    agent = _agent({"algo.pretrain_steps": 1, "algo.contrastive_updates": mode})
-    agent.update(_train_batch(agent, seed=0))  # pre-training: InfoNCE steps W in both modes
+    agent = ccm_agent({"algo.pretrain_steps": 1, "algo.contrastive_updates": mode})
+    agent.update(train_batch(agent, seed=0))  # pre-training: InfoNCE steps W in both modes
     w, enc = agent.score.weight.detach().clone(), [p.detach().clone() for p in agent.encoder.parameters()]
-    stats = agent.update(_train_batch(agent, seed=1))
+    stats = agent.update(train_batch(agent, seed=1))
     assert stats["phase/pretrain"] == 0.0 and np.isfinite(float(stats["loss/contrastive"]))
     assert (not torch.equal(w, agent.score.weight)) == w_moves
     assert any(not torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))  # the Q loss still trains it

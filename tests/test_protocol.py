@@ -11,42 +11,7 @@ from harness.suites import Task, make_suite
 from harness.suites.toy import PointTask
 from harness.training.protocol import evaluate
 from harness.training.vec_env import VecMetaEnv
-from metacard.core.types import DataSpec
-
-
-class ScriptedAgent:
-    """Stands still until its belief has been inferred, then drives at full speed along +x.
-
-    On the point robot the return of an episode therefore tells which belief it ran with.
-    """
-
-    latent_dim = 1
-    data_spec = DataSpec(1, 1, 1)
-
-    def __init__(self) -> None:
-        self.calls: list[tuple[str, tuple[int, ...], bool]] = []
-
-    def reset(self, num_envs: int, generator: torch.Generator) -> None:
-        self.inferred = np.zeros(num_envs, bool)
-        self.steps = np.zeros(num_envs, int)
-        self.calls.append(("reset", (num_envs,), False))
-
-    def act(self, obs: np.ndarray, deterministic: bool, active: np.ndarray | None = None) -> np.ndarray:
-        return np.where(self.inferred[:, None], np.array([[1.0, 0.0]]), 0.0).astype(np.float32)
-
-    def observe(self, obs, act, rew, next_obs, active) -> None:  # noqa: ANN001
-        self.steps += active
-
-    def end_episode(self, slots: np.ndarray, infer: bool) -> None:
-        if len(slots):
-            self.calls.append(("end_episode", tuple(int(s) for s in slots), infer))
-            self.inferred[slots] = infer
-
-    def condition(self, slots, context) -> None:  # noqa: ANN001
-        raise AssertionError("the protocol must not condition on external context")
-
-    def belief_mean(self) -> np.ndarray:
-        return self.steps[:, None].astype(np.float32)
+from tests.helpers import ScriptedAgent
 
 
 @pytest.fixture

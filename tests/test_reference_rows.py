@@ -10,13 +10,13 @@ from harness.config.registry import get_method
 from harness.config.run_config import resolve
 from harness.suites import make_suite
 from metacard.core.types import TrainBatch
-from tests.learning import adapted_vs_prior
-from tests.test_pearl import _batch as random_transitions
-from tests.test_pearl import (
+from tests.device_checks import (
     assert_bf16_update_close_to_fp32,
     assert_update_names_every_device,
     assert_update_reads_nothing_back,
 )
+from tests.helpers import random_transitions
+from tests.learning import adapted_vs_prior
 
 
 @pytest.mark.parametrize("method", ["sac", "oracle"])

@@ -13,32 +13,24 @@ import pytest
 import torch
 
 from harness.config.protocol import ProtocolConfig
-from harness.config.registry import get_method
-from harness.config.run_config import resolve
 from harness.suites import make_suite
 from harness.suites.base import StepResult, Task
 from harness.training.collect import rollout
 from harness.training.protocol import evaluate
-from harness.training.trainer import make_trainer
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.encoders import context_features
-from metacard.core.seeding import seed_torch_init, torch_stream
 from metacard.core.types import TransitionBatch
-from tests.test_protocol import ScriptedAgent
+from tests.helpers import ScriptedAgent, SmokeRun, smoke_agent, smoke_trainer
 
 ENC_TAG = 500.0  # encoder-buffer rows are tagged 1000·task + 500 + step, RL-buffer rows 1000·task + step
 
 
-def _trainer(method: str, **schedule: int):
+def _trainer(method: str, **schedule: int) -> SmokeRun:
+    """`smoke_trainer` of ``method`` on point-robot with ``schedule.*`` overrides; CCM without pre-training."""
     overrides = {f"schedule.{k}": v for k, v in schedule.items()}
     if method == "ccm":
         overrides["algo.pretrain_steps"] = 0
-    cfg = resolve(method, "point-robot", budget="smoke", overrides=overrides)
-    suite = make_suite("point-robot", 0, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(0)
-    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch_stream(0, "train"))
-    return cfg, suite, make_trainer([cfg], [suite], agent)
+    return smoke_trainer(method, overrides=overrides)
 
 
 def _tagged(tag: float, n: int = 30) -> dict[str, np.ndarray]:
@@ -57,7 +49,7 @@ def _tagged(tag: float, n: int = 30) -> dict[str, np.ndarray]:
 def test_a_replay_batch_draws_context_from_the_encoder_buffer_and_rl_rows_from_the_rl_buffer_of_its_tasks(
     method: str,
 ) -> None:
-    _, suite, trainer = _trainer(method)
+    _, suite, _, trainer = _trainer(method)
     trainer.close()
     seed = trainer.seeds[0]
     n = len(suite.train_tasks)
@@ -89,7 +81,7 @@ def test_collection_phases_fill_the_buffers_pearl_says_and_condition_on_the_slot
     # iteration 0: 20 initial steps on every task (both buffers); then for the sampled tasks the encoder buffer
     # is emptied, the prior (20) and posterior (40) phases go to both buffers, the extra RL phase (40) to the
     # RL buffer only; the posterior phases draw each slot's context from its own task's encoder buffer
-    cfg, suite, trainer = _trainer(
+    cfg, suite, _, trainer = _trainer(
         "pearl", num_initial_steps=20, num_steps_prior=20, num_steps_posterior=40, num_extra_rl_steps_posterior=40
     )
     seed = trainer.seeds[0]
@@ -217,9 +209,7 @@ def test_the_protocol_acts_with_the_configured_determinism(point_robot, determin
 
 
 def test_end_episode_draws_z_from_the_prior_or_from_the_posterior_of_the_slots_active_steps() -> None:
-    cfg = resolve("pearl", "point-robot", budget="smoke")
-    seed_torch_init(0)
-    agent = get_method("pearl").build(cfg.algo, 2, 2, torch.Generator().manual_seed(0))
+    agent = smoke_agent("pearl")
     acting = torch.Generator().manual_seed(3)
     agent.reset(2, acting)
     rng = np.random.default_rng(0)

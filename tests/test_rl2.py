@@ -8,51 +8,23 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.rl2 import RL2Agent, RL2Config
-from harness.config.run_config import resolve
-from harness.suites import make_suite
 from harness.training.collect import rollout
 from harness.training.onpolicy import trials_from_rollout
-from harness.training.trainer import make_trainer
 from metacard.core.protocols import OnPolicyAgent
-from metacard.core.seeding import seed_torch_init
 from metacard.core.types import TrainBatch
 from tests.device_checks import host_reads
+from tests.helpers import act_and_observe, rl2_agent, short_trainer
 
 OBS, ACT = 2, 2
 
 
-def _agent(seed: int = 0, **kw) -> RL2Agent:
-    cfg = RL2Config(hidden_size=8, state_embed=4, action_embed=4, reward_embed=4, head_hidden=(8,), **kw)
-    torch.manual_seed(seed)
-    return RL2Agent(cfg, OBS, ACT, torch.Generator().manual_seed(seed))
-
-
-def _step(agent, obs, active=None, rew=1.0):
-    e = obs.shape[0]
-    act = agent.act(obs, deterministic=False)
-    agent.observe(obs, act, np.full(e, rew, np.float32), obs + 0.1, np.ones(e, bool) if active is None else active)
-    return act
-
-
-def _trainer(method: str = "rl2", env: str = "point-robot", **overrides):
-    cfg = resolve(method, env, budget="smoke", overrides={"schedule.num_iterations": 3, **overrides})
-    suite = make_suite(env, 0, cfg.suite)
-    probe = suite.make_env()
-    seed_torch_init(0)
-    from harness.config.registry import get_method
-
-    agent = get_method(method).build(cfg.algo, probe.obs_dim, probe.act_dim, torch.Generator().manual_seed(0))
-    return cfg, suite, agent, make_trainer([cfg], [suite], agent)
-
-
 def test_hidden_state_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
-    agent = _agent()
+    agent = rl2_agent()
     obs = np.random.default_rng(0).normal(size=(3, OBS)).astype(np.float32)
     agent.reset(3, torch.Generator().manual_seed(1))
     assert torch.count_nonzero(agent.h) == 0
     for _ in range(4):
-        _step(agent, obs)
+        act_and_observe(agent, obs)
     h = agent.h.clone()
     assert torch.count_nonzero(h) > 0
     agent.end_episode(np.array([0, 1]), infer=False)  # infer is irrelevant to a recurrent agent
@@ -66,35 +38,35 @@ def test_hidden_state_is_kept_across_episodes_and_reset_at_a_new_task() -> None:
 
 
 def test_inactive_slots_keep_their_state() -> None:
-    agent = _agent()
+    agent = rl2_agent()
     obs = np.ones((3, OBS), np.float32)
     agent.reset(3, torch.Generator().manual_seed(1))
-    _step(agent, obs)
+    act_and_observe(agent, obs)
     h = agent.h.clone()
-    _step(agent, obs, active=np.array([True, False, True]))
+    act_and_observe(agent, obs, active=np.array([True, False, True]))
     torch.testing.assert_close(agent.h[0, 1], h[0, 1])
     assert not torch.equal(agent.h[0, 0], h[0, 0])
     assert [len(r) for r in agent.raw_actions()] == [2, 1, 2]
 
 
 def test_the_gru_input_carries_the_previous_action_reward_and_new_episode_flag() -> None:
-    agent = _agent()
+    agent = rl2_agent()
     obs = np.zeros((2, OBS), np.float32)
     agent.reset(2, torch.Generator().manual_seed(1))
-    act = _step(agent, obs, rew=0.7)
+    act = act_and_observe(agent, obs, rew=0.7)
     np.testing.assert_allclose(agent.prev_act[0].numpy(), act)
     np.testing.assert_allclose(agent.prev_rew.numpy(), 0.7)
     agent.end_episode(np.array([1]), infer=True)
     assert agent.new_episode.flatten().tolist() == [0.0, 1.0]
-    _step(agent, obs)
+    act_and_observe(agent, obs)
     assert agent.new_episode.flatten().tolist() == [0.0, 0.0]
 
 
 def test_actions_are_clipped_gaussian_samples_in_range() -> None:
-    agent = _agent(init_std=5.0)
+    agent = rl2_agent(init_std=5.0)
     agent.reset(64, torch.Generator().manual_seed(1))
     obs = np.zeros((64, OBS), np.float32)
-    act = _step(agent, obs)
+    act = act_and_observe(agent, obs)
     raw = agent.raw_actions()
     assert act.shape == (64, ACT) and np.all(np.abs(act) <= 1.0)
     np.testing.assert_array_equal(act, np.clip(np.stack([r[0] for r in raw]), -1, 1))
@@ -103,7 +75,7 @@ def test_actions_are_clipped_gaussian_samples_in_range() -> None:
 
 def test_sequence_inputs_reproduce_the_acting_computation() -> None:
     """The update's full-sequence GRU sees exactly what acting saw: mean actions replay bit for bit."""
-    cfg, suite, agent, trainer = _trainer()
+    cfg, suite, agent, trainer = short_trainer("rl2")
     trainer.run_iteration(lambda: 0.0)  # moves the observation normaliser away from identity
     trainer.vec.set_tasks(suite.train_tasks[:2])
     agent.reset(2, torch.Generator().manual_seed(3))
@@ -125,7 +97,7 @@ def test_sequence_inputs_reproduce_the_acting_computation() -> None:
 
 
 def test_ppo_trains_rl2_end_to_end_through_the_gru() -> None:
-    cfg, suite, agent, trainer = _trainer()
+    cfg, suite, agent, trainer = short_trainer("rl2")
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
     x = agent.sequence_inputs(trials)
@@ -148,7 +120,7 @@ def test_ppo_trains_rl2_end_to_end_through_the_gru() -> None:
 
 
 def test_contract_shapes_update_and_state_dict_round_trip() -> None:
-    cfg, suite, agent, trainer = _trainer()
+    cfg, suite, agent, trainer = short_trainer("rl2")
     assert isinstance(agent, OnPolicyAgent)
     assert agent.latent_dim == cfg.algo.hidden_size and agent.data_spec.batch_size == 0
     before = copy.deepcopy(agent.state_dict()["nets"])
@@ -156,7 +128,7 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
     trainer.close()
     after = agent.state_dict()["nets"]["net"]
     assert any(not torch.equal(before["net"][k], after[k]) for k in after)
-    clone = _trainer()[2]
+    clone = short_trainer("rl2")[2]
     clone.load_state_dict(copy.deepcopy(agent.state_dict()))
     obs = np.random.default_rng(3).normal(size=(4, OBS)).astype(np.float32)
     acts = []
@@ -174,7 +146,7 @@ def test_contract_shapes_update_and_state_dict_round_trip() -> None:
 def test_condition_reads_a_context_as_one_episode() -> None:
     from metacard.core.types import TransitionBatch
 
-    agent = _agent()
+    agent = rl2_agent()
     agent.reset(3, torch.Generator().manual_seed(1))
     ctx = TransitionBatch(*(torch.randn(2, 5, d) for d in (OBS, ACT, 1, OBS)), torch.zeros(2, 5, 1))
     agent.condition(np.array([0, 2]), ctx)
@@ -184,7 +156,7 @@ def test_condition_reads_a_context_as_one_episode() -> None:
 
 
 def test_learn_reads_nothing_back_to_the_host() -> None:
-    cfg, suite, agent, trainer = _trainer(**{"schedule.num_tasks": 4})
+    cfg, suite, agent, trainer = short_trainer("rl2", **{"schedule.num_tasks": 4})
     trials, _ = trainer.collect(trainer.sample_tasks())
     trainer.close()
     with host_reads() as calls:

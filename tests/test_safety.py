@@ -27,6 +27,7 @@ from harness.config.run_config import resolve
 from harness.run import CHECKPOINT_TAG, RunOptions, run
 from harness.store import checkpoint
 from harness.store.tracking import END_REASON_TAG, INTERRUPTED_TAG
+from tests.helpers import one_line_error
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -48,13 +49,6 @@ def _argv(uri: str, ckpt: Path, *extra: str) -> list[str]:
         "--no-progress",
         *extra,
     ]
-
-
-def _err(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "Traceback" not in err, err
-    return err
 
 
 def _runs(uri: str, experiment: str = EXPERIMENT) -> list:
@@ -104,7 +98,7 @@ def test_second_identical_run_refuses_and_the_first_logs_every_step_once(
     first = _spawn(_argv(mlflow_uri, ckpt, *SLOW_TOY))
     path = _wait_for_checkpoint(ckpt, first)
     before = path.read_bytes()
-    err = _err(capsys, _argv(mlflow_uri, ckpt, *SLOW_TOY))
+    err = one_line_error(capsys, _argv(mlflow_uri, ckpt, *SLOW_TOY))
     assert f"already running (pid {first.pid}, host {socket.gethostname()})" in err
     assert first.poll() is None, "the first run must still be running when the second is refused"
     assert first.wait(timeout=240) == 0
@@ -136,13 +130,13 @@ def test_malicious_checkpoint_is_refused_without_running_it(
     path = tmp_path / "ck" / EXPERIMENT / _config_hash() / checkpoint.FILE_NAME
     path.parent.mkdir(parents=True)
     torch.save({"format": checkpoint.FORMAT, "meta": {}, "trainer": _Payload(marker)}, path)
-    err = _err(capsys, _argv(mlflow_uri, tmp_path / "ck"))
+    err = one_line_error(capsys, _argv(mlflow_uri, tmp_path / "ck"))
     assert err.startswith(f"harness: error: refused checkpoint {path}") and "posix.system" in err
     assert not marker.exists()
     assert _runs(mlflow_uri) == []
     # a plain pickle (torch's legacy format) is not unpickled at all
     path.write_bytes(pickle.dumps(_Payload(marker)))
-    assert "not a torch zip archive" in _err(capsys, _argv(mlflow_uri, tmp_path / "ck"))
+    assert "not a torch zip archive" in one_line_error(capsys, _argv(mlflow_uri, tmp_path / "ck"))
     assert not marker.exists()
 
 
@@ -183,7 +177,7 @@ def test_checkpoint_of_another_config_or_format_is_refused_and_nothing_changes(
     misplaced.parent.mkdir()
     shutil.copy(own, misplaced)
     capsys.readouterr()
-    err = _err(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
+    err = one_line_error(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
     assert f"holds config {_config_hash()}" in err and f"not this run's config {_config_hash(seed=1)}" in err
     assert misplaced.read_bytes() == own.read_bytes()
     (still,) = _runs(mlflow_uri)  # no new run, the seed-0 run untouched
@@ -191,12 +185,12 @@ def test_checkpoint_of_another_config_or_format_is_refused_and_nothing_changes(
     assert _steps_once(mlflow_uri, seed0.info.run_id) == steps0
     # a checkpoint of another format (plain containers, so it loads) names both format numbers
     torch.save({"format": 1, "run_id": seed0.info.run_id, "config": {}, "trainer": {}}, misplaced)
-    err = _err(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
+    err = one_line_error(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
     assert "has format 1, this version reads format 4" in err
     # this format without its run id
     meta, state = checkpoint.load(own)
     torch.save({"format": checkpoint.FORMAT, "meta": {"config_hash": meta.config_hash}, "trainer": {}}, misplaced)
-    assert "incomplete" in _err(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
+    assert "incomplete" in one_line_error(capsys, _argv(mlflow_uri, ckpt, "--seed", "1"))
 
 
 def test_checkpoint_that_does_not_fit_the_code_leaves_its_run_killed_with_a_reason(
@@ -215,7 +209,7 @@ def test_checkpoint_that_does_not_fit_the_code_leaves_its_run_killed_with_a_reas
     name = next(iter(nets))
     nets[name] = torch.zeros(*nets[name].shape[:-1], nets[name].shape[-1] + 1)  # another code version's shape
     checkpoint.save(path, meta, state)
-    err = _err(capsys, _argv(mlflow_uri, tmp_path / "ck"))
+    err = one_line_error(capsys, _argv(mlflow_uri, tmp_path / "ck"))
     assert "does not fit this code version: RuntimeError" in err and "--fresh" in err
     (killed,) = _runs(mlflow_uri)
     assert killed.info.status == "KILLED"
@@ -433,7 +427,7 @@ def test_server_answering_503_on_its_api_is_one_line_without_retries(
     threading.Thread(target=server.serve_forever, daemon=True).start()
     uri = f"http://127.0.0.1:{server.server_address[1]}"
     try:
-        err = _err(capsys, _argv(uri, tmp_path / "ck"))
+        err = one_line_error(capsys, _argv(uri, tmp_path / "ck"))
     finally:
         server.shutdown()
     assert err == f"harness: error: MLflow tracking server at {uri} answered HTTP 503 on its REST API"
@@ -452,7 +446,7 @@ def test_server_answering_503_on_its_api_is_one_line_without_retries(
 def test_bad_values_are_refused_naming_the_key(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, override: str, needle: str
 ) -> None:
-    err = _err(capsys, _argv("sqlite:///unused.db", tmp_path, "--set", override))
+    err = one_line_error(capsys, _argv("sqlite:///unused.db", tmp_path, "--set", override))
     assert needle in err
 
 

@@ -11,11 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from harness.config.registry import get_method
-from harness.config.run_config import resolve
-from harness.suites import make_suite
 from metacard.core.seeds import merge_states, split_state
-from metacard.core.types import DataSpec, TrainBatch, TransitionBatch
+from metacard.core.types import DataSpec, TrainBatch
+from tests.helpers import flat_tensors, point_robot_method, random_transitions
 
 SEED_AXIS_METHODS = ("pearl", "sac", "oracle", "metacard", "sfc", "ccm")
 SEEDS = (0, 1, 2)
@@ -25,30 +23,18 @@ OVERRIDES = {"ccm": {"algo.pretrain_steps": 1}}
 """CCM pre-trains for its first updates (5 at the smoke budget): one pre-training update, then RL updates."""
 
 
-def _setup(method: str, overrides: dict | None = None):
-    cfg = resolve(method, "point-robot", budget="smoke", overrides=overrides or OVERRIDES.get(method, {}))
-    obs_dim = make_suite("point-robot", 0, cfg.suite).make_env().obs_dim
-    return get_method(method), cfg, obs_dim
-
-
-def _transitions(t: int, n: int, obs_dim: int, act_dim: int, g: torch.Generator) -> TransitionBatch:
-    return TransitionBatch(
-        obs=torch.randn(t, n, obs_dim, generator=g),
-        act=torch.rand(t, n, act_dim, generator=g) * 2 - 1,
-        rew=torch.randn(t, n, 1, generator=g),
-        next_obs=torch.randn(t, n, obs_dim, generator=g),
-        terminated=(torch.rand(t, n, 1, generator=g) < 0.1).float(),
-    )
-
-
 def seed_batch(spec: DataSpec, obs_dim: int, act_dim: int, data_seed: int, num_tasks: int = 2) -> TrainBatch:
     """One seed's batch, without the seed axis: random transitions of the spec's shapes."""
     g = torch.Generator().manual_seed(data_seed)
     t = spec.meta_batch
     task_ids = torch.randint(0, num_tasks, (t,), generator=g)
-    context = _transitions(t, spec.context_size, obs_dim, act_dim, g)
-    rl = _transitions(t, spec.batch_size, obs_dim, act_dim, g)
-    extra = _transitions(t, spec.context_size, obs_dim, act_dim, g) if spec.num_context_draws > 1 else None
+    context = random_transitions(t, spec.context_size, obs_dim, act_dim, g, terminal_rate=0.1)
+    rl = random_transitions(t, spec.batch_size, obs_dim, act_dim, g, terminal_rate=0.1)
+    extra = (
+        random_transitions(t, spec.context_size, obs_dim, act_dim, g, terminal_rate=0.1)
+        if spec.num_context_draws > 1
+        else None
+    )
     return TrainBatch(task_ids, context, rl, extra)
 
 
@@ -65,14 +51,14 @@ def _train(agent, batches_per_update: list[list[TrainBatch]]) -> list[dict[str, 
 
 
 def _data(method: str, data_seeds: list[int]) -> list[list[TrainBatch]]:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     data = spec.build(cfg.algo, obs_dim, 2, torch.Generator()).data_spec  # what the method asks for (CCM: two draws)
     return [[seed_batch(data, obs_dim, 2, 100 * u + s) for s in data_seeds] for u in range(UPDATES)]
 
 
 @pytest.mark.parametrize("method", SEED_AXIS_METHODS)
 def test_each_seed_of_a_batched_agent_equals_that_seed_run_alone(method: str) -> None:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     data = _data(method, list(SEEDS))
     together = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
     assert together.num_seeds == len(SEEDS)
@@ -93,7 +79,7 @@ def test_each_seed_of_a_batched_agent_equals_that_seed_run_alone(method: str) ->
 
 @pytest.mark.parametrize("method", SEED_AXIS_METHODS)
 def test_changing_one_seeds_data_changes_no_other_seed(method: str) -> None:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     base, changed = _data(method, [0, 1, 2]), _data(method, [0, 7, 2])
     runs = []
     for data in (base, changed):
@@ -112,7 +98,7 @@ def test_changing_one_seeds_data_changes_no_other_seed(method: str) -> None:
 @pytest.mark.parametrize("method", SEED_AXIS_METHODS)
 def test_a_batched_agent_acts_per_seed_with_each_seeds_networks(method: str) -> None:
     """Acting on K × E seed-major slots: seed k's actions are those of seed k acting alone."""
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     e = 2
     obs = np.random.default_rng(0).normal(size=(len(SEEDS) * e, obs_dim)).astype(np.float32)
     together = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
@@ -124,17 +110,9 @@ def test_a_batched_agent_acts_per_seed_with_each_seeds_networks(method: str) -> 
         np.testing.assert_allclose(got[k * e : (k + 1) * e], alone.act(obs[k * e : (k + 1) * e], False), atol=TOL)
 
 
-def _flat_tensors(state, prefix: str = "") -> dict[str, torch.Tensor]:
-    if isinstance(state, dict):
-        return {k: v for key, sub in state.items() for k, v in _flat_tensors(sub, f"{prefix}{key}.").items()}
-    if isinstance(state, list | tuple):
-        return {k: v for i, sub in enumerate(state) for k, v in _flat_tensors(sub, f"{prefix}{i}.").items()}
-    return {prefix: state} if isinstance(state, torch.Tensor) else {}
-
-
 @pytest.mark.parametrize("method", SEED_AXIS_METHODS)
 def test_a_seeds_slice_of_the_state_is_its_lone_state_and_merging_the_slices_restores_the_batch(method: str) -> None:
-    spec, cfg, obs_dim = _setup(method)
+    spec, cfg, obs_dim = point_robot_method(method, OVERRIDES.get(method, {}))
     data = _data(method, list(SEEDS))[:1]
     together = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
     _train(together, data)
@@ -142,15 +120,15 @@ def test_a_seeds_slice_of_the_state_is_its_lone_state_and_merging_the_slices_res
     slices = [split_state(state, k, len(SEEDS)) for k in range(len(SEEDS))]
     alone = spec.build_seeds(cfg.algo, obs_dim, 2, [SEEDS[1]], torch.device("cpu"))
     _train(alone, [[data[0][1]]])
-    mine, lone = _flat_tensors(slices[1]), _flat_tensors(alone.state_dict())
+    mine, lone = flat_tensors(slices[1]), flat_tensors(alone.state_dict())
     assert mine.keys() == lone.keys()
     for name, t in lone.items():
         if t.is_floating_point():
             torch.testing.assert_close(mine[name], t, atol=TOL, rtol=TOL, msg=name)
         else:
             assert torch.equal(mine[name], t), name  # generator states, counters
-    merged = _flat_tensors(merge_states(slices))
-    assert all(torch.equal(merged[n], t) for n, t in _flat_tensors(state).items())
+    merged = flat_tensors(merge_states(slices))
+    assert all(torch.equal(merged[n], t) for n, t in flat_tensors(state).items())
     further = spec.build_seeds(cfg.algo, obs_dim, 2, SEEDS, torch.device("cpu"))
     _train(further, _data(method, list(SEEDS))[:2])
     with pytest.raises(ValueError, match="different steps"):  # Adam's step count: 1 in one, 2 in the other

@@ -14,6 +14,10 @@ from harness.training.protocol import EvalResult, eval_tasks, evaluate_seed_spli
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.seeds import merge_states, split_state
 
+# env slots per seed at least (all train tasks where fewer): off-policy iteration 0 collects every train task this many
+# at a time, a harness choice (oyster's rlkit/core/rl_algorithm.py collects them one task at a time)
+MIN_SLOTS = 10
+
 
 class SeedState(Protocol):
     suite: TaskSuite

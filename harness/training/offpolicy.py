@@ -20,7 +20,7 @@ from harness.suites.base import TaskSuite
 from harness.training.collect import rollout
 from harness.training.diagnostics import ReplayReturn, log_pi_above_uniform
 from harness.training.iteration_log import IterationLog
-from harness.training.lockstep import Lockstep
+from harness.training.lockstep import MIN_SLOTS, Lockstep
 from harness.training.protocol import eval_metrics
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.buffers import MultiTaskReplay
@@ -100,7 +100,7 @@ class OffPolicyTrainer(Lockstep):
         obs_dim, act_dim = probe.obs_dim, probe.act_dim
         n_train = len(suites[0].train_tasks)
         n_eval = max(self.eval_tasks(suites[0], "train"), self.eval_tasks(suites[0], "test"), key=len)
-        self.slots = max(sch.num_tasks_sample, min(n_train, 10), len(n_eval))
+        self.slots = max(sch.num_tasks_sample, min(n_train, MIN_SLOTS), len(n_eval))
         """Env slots per seed; the vector env holds K groups of them, seed-major."""
         envs = [
             probe if (k, j) == (0, 0) else suite.make_env() for k, suite in enumerate(suites) for j in range(self.slots)
@@ -111,7 +111,7 @@ class OffPolicyTrainer(Lockstep):
         self.iteration = 0  # completed iterations
 
     # ---- collection -------------------------------------------------------------------------
-    def _collect(self, task_ids: list[np.ndarray], num_steps: int, posterior: bool, to_encoder: bool) -> None:
+    def _collect(self, task_ids: list[np.ndarray], num_steps: int, *, posterior: bool, to_encoder: bool) -> None:
         """One phase on every seed's ``task_ids[k]`` (the same count per seed) in one rollout."""
         if num_steps == 0:
             return
@@ -160,7 +160,8 @@ class OffPolicyTrainer(Lockstep):
         if self.iteration == 0:
             ids = np.arange(n_train)
             for start in range(0, n_train, self.slots):
-                self._collect([ids[start : start + self.slots]] * self.num_seeds, sch.num_initial_steps, False, True)
+                chunk = [ids[start : start + self.slots]] * self.num_seeds
+                self._collect(chunk, sch.num_initial_steps, posterior=False, to_encoder=True)
         task_ids = [s.rngs["tasks"].integers(0, n_train, sch.num_tasks_sample) for s in self.seeds]
         for s, ids in zip(self.seeds, task_ids):
             for t in ids:

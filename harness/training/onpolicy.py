@@ -30,7 +30,7 @@ from harness.config.schedule import OnPolicySchedule
 from harness.suites.base import TaskSuite
 from harness.training.collect import Rollout, rollout
 from harness.training.iteration_log import IterationLog
-from harness.training.lockstep import Lockstep
+from harness.training.lockstep import MIN_SLOTS, Lockstep
 from harness.training.protocol import eval_metrics
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.device import fetch_seed_means, restore_generator
@@ -138,7 +138,7 @@ class OnPolicyTrainer(Lockstep):
         sch = cfg.schedule
         probe = suites[0].make_env()
         n_eval = max(self.eval_tasks(suites[0], "train"), self.eval_tasks(suites[0], "test"), key=len)
-        self.slots = max(sch.num_tasks, min(len(suites[0].train_tasks), 10), len(n_eval))
+        self.slots = max(sch.num_tasks, min(len(suites[0].train_tasks), MIN_SLOTS), len(n_eval))
         """Env slots per seed; the vector env holds K groups of them, seed-major."""
         envs = [
             probe if (k, j) == (0, 0) else suite.make_env() for k, suite in enumerate(suites) for j in range(self.slots)

@@ -59,11 +59,12 @@ def evaluate(
     protocol: ProtocolConfig,
     rng: np.random.Generator,
     generator: torch.Generator,
+    *,
     has_success: bool = True,
 ) -> EvalResult:
     """Run the protocol on ``tasks`` (at most ``vec.num_envs`` at a time) with the eval streams given;
     ``has_success``: whether their suite defines success (else ``success_rate`` is None)."""
-    return evaluate_seeds(agent, vec, [tasks], protocol, [rng], [generator], has_success)[0]
+    return evaluate_seeds(agent, vec, [tasks], protocol, [rng], [generator], has_success=has_success)[0]
 
 
 def evaluate_seeds(
@@ -73,6 +74,7 @@ def evaluate_seeds(
     protocol: ProtocolConfig,
     rngs: Sequence[np.random.Generator],
     generators: Sequence[torch.Generator],
+    *,
     has_success: bool = True,
 ) -> list[EvalResult]:
     """`evaluate` for each of an agent's K seeds at once, seed k on ``tasks[k]`` (as many per seed) with its
@@ -109,7 +111,7 @@ def evaluate_seeds(
             for k, chunk in enumerate(chunks):
                 mine = slice(k * e, (k + 1) * e)
                 acc[k].add(out.transitions[mine], out.episodes[mine], latent[mine], chunk, protocol)
-    return [a.result(protocol, has_success) for a in acc]
+    return [a.result(protocol, has_success=has_success) for a in acc]
 
 
 @dataclass
@@ -142,7 +144,7 @@ class _Accumulator:
         n_explore = protocol.num_exploration_episodes
         self.features += [context_features(t, e, n_explore) for t, e in zip(transitions, episodes, strict=True)]
 
-    def result(self, protocol: ProtocolConfig, has_success: bool) -> EvalResult:
+    def result(self, protocol: ProtocolConfig, *, has_success: bool) -> EvalResult:
         ret = np.concatenate([np.asarray(r, float) for r in self.returns])  # [tasks * trials, episodes]
         suc = np.concatenate([np.asarray(s, float) for s in self.successes])
         scored = slice(protocol.num_exploration_episodes, None)
@@ -193,7 +195,7 @@ def evaluate_seed_splits(
             protocol,
             rngs,
             generators,
-            suites[0].has_success,
+            has_success=suites[0].has_success,
         )
         for split in ("train", "test")
     }

@@ -548,7 +548,7 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
         "study",
         choices=STUDIES,
         help="paper_table: Table 1 and curves; ablation: MetaCARD with and without L_CARD (Fig. 7);"
-        " tsne: latent contexts on faucet-close (Fig. 6)",
+        " tsne: latent contexts on plate-slide (Fig. 6)",
     )
     s.add_argument("--budget", default="smoke", help=texts["budget"])
     s.add_argument("--seeds", type=int, nargs="+", default=None, help="(default: 0 1 2; tsne: 0)")
@@ -558,7 +558,7 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
         default=None,
         help=f"each {texts['method']} (default: paper_table every one; ablation metacard; tsne metacard pearl sfc ccm)",
     )
-    s.add_argument("--envs", nargs="+", default=None, help=f"{texts['env']} (default: the suite's; tsne: faucet-close)")
+    s.add_argument("--envs", nargs="+", default=None, help=f"{texts['env']} (default: the suite's; tsne: plate-slide)")
     s.add_argument(
         "--variants",
         nargs="+",
@@ -578,7 +578,12 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
     s.add_argument("--out", type=Path, default=None, help="rendered files (default: reports/out/<study>)")
     _add_set(s, "override for every cell")
     s.add_argument("--fresh", action="store_true", help="retrain every cell even if an identical run finished")
-    s.add_argument("--tsne-trials", type=int, default=20, help="tsne: protocol trials (points) per test task")
+    s.add_argument(
+        "--tsne-trials",
+        type=int,
+        default=None,
+        help="tsne: protocol trials (points) per test task (default: 2 at smoke, else 20)",
+    )
     _add_device(s, "every cell")
     s.add_argument(
         "--batch-seeds",

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from tempfile import TemporaryDirectory
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -40,12 +40,12 @@ from reports.labels import (
     suite_short_name,
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
-from reports.render import MISSING, to_csv, to_html, to_latex, to_markdown
+from reports.render import MISSING, Table, to_csv, to_html, to_latex, to_markdown
 from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
 from reports.tables import build_adaptation_gain, build_aggregate, build_table1
-from reports.tsne import Latents, TsnePanel, embed, plot_tsne, reference_table, separation_scores
+from reports.tsne import REFERENCES, Latents, TsnePanel, embed, plot_tsne, reference_table, separation_scores
 
 ABLATION = ("metacard", (DEFAULT_VARIANT, "no-lcard"))
 """Fig. 7: MetaCARD with and without L_CARD (beta = 0). Other MetaCARD variants in the runs
@@ -127,32 +127,53 @@ def table_blocks(runs: pd.DataFrame, envs: Sequence[str] | None) -> list[tuple[s
     return [(title, block) for title, block in blocks if block]
 
 
-def _write_table1(
-    runs: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str]
-) -> dict[str, Path]:
-    """``table1.{md,tex,html}``, one table per block (a heading each in Markdown when there are several), and
-    ``adaptation.md``, every method's adaptation gain in the same blocks."""
-    blocks = table_blocks(runs, envs)
-    several = len(blocks) > 1
-    tables, gains = [], []
-    for n, (title, block) in enumerate(blocks):
+Blocks = list[tuple[str, Table]]
+"""One table per block of `table_blocks`, with the block's title."""
+
+
+def _table1_tables(runs: pd.DataFrame, envs: Sequence[str] | None, method_order: Sequence[str]) -> Blocks:
+    """Table 1 of every block: the first labelled ``tab:table1``, the others ``tab:table1-<title>``."""
+    tables = []
+    for n, (title, block) in enumerate(table_blocks(runs, envs)):
         label = "tab:table1" if n == 0 else f"tab:table1-{title.lower().replace(' ', '-')}"
         tables.append((title, build_table1(runs, block, method_order, label=label)))
-        gains.append((title, build_adaptation_gain(runs, block, method_order)))
+    return tables
 
-    def markdown(parts: list[tuple[str, Any]]) -> str:
-        return "\n".join(f"## {title}\n\n{to_markdown(t)}" if several else to_markdown(t) for title, t in parts)
 
+def _blocks_markdown(parts: Blocks) -> str:
+    """The tables in Markdown, each under a ``## <title>`` heading when there are several."""
+    several = len(parts) > 1
+    return "\n".join(f"## {title}\n\n{to_markdown(t)}" if several else to_markdown(t) for title, t in parts)
+
+
+def _write_table1(tables: Blocks, out_dir: Path) -> dict[str, Path]:
+    """``table1.{md,tex,html}``, one table per block."""
     return {
-        "table1.md": _write(out_dir / "table1.md", markdown(tables)),
+        "table1.md": _write(out_dir / "table1.md", _blocks_markdown(tables)),
         "table1.tex": _write(out_dir / "table1.tex", "\n".join(to_latex(t) for _, t in tables)),
         "table1.html": _write(out_dir / "table1.html", "\n".join(to_html(t) for _, t in tables)),
-        "table1.csv": _write(out_dir / "table1.csv", _csv(tables)),
-        "adaptation.md": _write(out_dir / "adaptation.md", markdown(gains)),
     }
 
 
-def _csv(tables: list[tuple[str, Any]]) -> str:
+def _write_table1_csv(tables: Blocks, out_dir: Path) -> dict[str, Path]:
+    """``table1.csv``: every block's cells in one CSV (`_csv`)."""
+    return {"table1.csv": _write(out_dir / "table1.csv", _csv(tables))}
+
+
+def _write_adaptation(
+    runs: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str]
+) -> dict[str, Path]:
+    """``adaptation.md``: every method's adaptation gain, in Table 1's blocks."""
+    gains = [(title, build_adaptation_gain(runs, block, method_order)) for title, block in table_blocks(runs, envs)]
+    return {"adaptation.md": _write(out_dir / "adaptation.md", _blocks_markdown(gains))}
+
+
+def _write_if_any(out_dir: Path, name: str, text: str | None) -> dict[str, Path]:
+    """``name`` holding ``text``; no file where there is no text."""
+    return {} if text is None else {name: _write(out_dir / name, text)}
+
+
+def _csv(tables: Blocks) -> str:
     """Every block's cells in one CSV, with a leading ``block`` column."""
     lines = []
     for n, (title, table) in enumerate(tables):
@@ -194,17 +215,19 @@ def render_all(
     runs = _selected_runs(source, include_unfinished, budget, methods, envs, kinds, notify)
     require_unique_cells(runs)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = _write_table1(runs, out_dir, envs, method_order)
-    for name, text in (
-        ("aggregate.md", aggregate_markdown(runs, envs, method_order, reps, seed)),
-        ("ablation.md", ablation_markdown(runs, envs, reps, seed, interval)),
-    ):
-        if text is not None:
-            written[name] = _write(out_dir / name, text)
+    tables = _table1_tables(runs, envs, method_order)
+    written = _write_table1(tables, out_dir)
+    written.update(_write_table1_csv(tables, out_dir))
+    written.update(_write_adaptation(runs, out_dir, envs, method_order))
+    written.update(_write_if_any(out_dir, "aggregate.md", aggregate_markdown(runs, envs, method_order, reps, seed)))
+    written.update(_write_if_any(out_dir, "ablation.md", ablation_markdown(runs, envs, reps, seed, interval)))
     curves = source.curves(runs)
-    written.update(
-        _write_figures(curves, out_dir, envs, method_order, ordered(runs["suite"], tuple(SUITE_SHORT_NAMES)))
-    )
+    suites = ordered(runs["suite"], tuple(SUITE_SHORT_NAMES))
+    curve_files, captions = _write_curves(curves, out_dir, envs, method_order, suites)
+    ablation_files, ablation_captions = _write_ablation_figure(curves, out_dir, envs)
+    written.update(curve_files)
+    written.update(ablation_files)
+    written.update(_write_captions(out_dir, captions + ablation_captions))
     return written
 
 
@@ -246,10 +269,10 @@ def ablation_markdown(
     return "\n".join(parts)
 
 
-def _write_figures(
+def _write_curves(
     curves: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str], suites: list[str]
-) -> dict[str, Path]:
-    """``curves_<suite>`` per suite, ``ablation`` where MetaCARD has variants, and their ``captions.md``."""
+) -> tuple[dict[str, Path], list[str]]:
+    """``curves_<suite>`` per suite, and each figure's line of ``captions.md``."""
     written: dict[str, Path] = {}
     captions = []
     for suite in ordered(curves["suite"], suites):
@@ -261,19 +284,32 @@ def _write_figures(
         spec = score_spec(suite)
         what = f"Meta-test {spec.unit} on {suite_label(suite)}, one panel per task"
         captions.append(f"- `{stem}`: {_curve_caption(suite_curves[suite_curves['metric'] == spec.metric], what)}")
+    return written, captions
+
+
+def _write_ablation_figure(
+    curves: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None
+) -> tuple[dict[str, Path], list[str]]:
+    """``ablation`` where MetaCARD has variants (`_ablation_variants`), and its line of ``captions.md``; nothing
+    otherwise."""
     method, pair = ABLATION
     variants = _ablation_variants(curves, method, pair)
-    if variants is not None:
-        written.update(save_figure(plot_ablation(curves, envs, method, variants), out_dir, "ablation"))
-        ablation_curves = curves[(curves["method"] == method) & curves["variant"].isin(variants)]
-        others = ", ".join(method_label(method, variant) for variant in variants[1:])
-        what = f"Meta-test score of {method_label(method)} and its variants ({others})"
-        if variants == list(pair):
-            what = f"Meta-test score of {method_label(method)} with and without L_CARD (beta = 0)"
-        captions.append(f"- `ablation`: {_curve_caption(ablation_curves[ablation_curves['split'] == 'test'], what)}")
-    if captions:
-        written["captions.md"] = _write(out_dir / "captions.md", "# Figure captions\n\n" + "\n".join(captions) + "\n")
-    return written
+    if variants is None:
+        return {}, []
+    written = dict(save_figure(plot_ablation(curves, envs, method, variants), out_dir, "ablation"))
+    ablation_curves = curves[(curves["method"] == method) & curves["variant"].isin(variants)]
+    others = ", ".join(method_label(method, variant) for variant in variants[1:])
+    what = f"Meta-test score of {method_label(method)} and its variants ({others})"
+    if variants == list(pair):
+        what = f"Meta-test score of {method_label(method)} with and without L_CARD (beta = 0)"
+    return written, [f"- `ablation`: {_curve_caption(ablation_curves[ablation_curves['split'] == 'test'], what)}"]
+
+
+def _write_captions(out_dir: Path, captions: list[str]) -> dict[str, Path]:
+    """``captions.md``, one line per figure; no file without figures."""
+    if not captions:
+        return {}
+    return {"captions.md": _write(out_dir / "captions.md", "# Figure captions\n\n" + "\n".join(captions) + "\n")}
 
 
 def render_tsne(
@@ -317,6 +353,42 @@ def render_tsne(
     return files
 
 
+def _untrained_scores(latents: Latents, random_state: int) -> dict[str, float] | None:
+    """`separation_scores` of the untrained encoder's latents on the rows of ``latents`` (None without them)."""
+    if "z_untrained" not in latents.references:
+        return None
+    return separation_scores(latents.references["z_untrained"], latents.task_index, random_state)
+
+
+def _tsne_caption(env: str, split: str, panels: Sequence[TsnePanel]) -> str:
+    """The t-SNE figure's caption: what a point and a colour are, how many of them, what the titles' scores are."""
+    counts = sorted({panel.labels.size for panel in panels})
+    tasks = sorted({np.unique(panel.labels).size for panel in panels})
+    points = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
+    num_tasks = f"{tasks[0]}" if len(tasks) == 1 else f"{tasks[0]}–{tasks[-1]}"
+    text = (
+        f"t-SNE of latent contexts on {env_label(env)} ({split} tasks), one panel per method (the seed in its"
+        f" title): each point is the posterior mean z of one task in one meta-test trial, coloured by task (key"
+        f" below the panels); {points} points over {num_tasks} tasks per panel. Under each title, the silhouette"
+        " and the cross-validated probe accuracy of task identity in the latent space itself (not in the 2-D map)"
+    )
+    if all(panel.untrained is not None for panel in panels):
+        return text + f", each beside the same score of the {REFERENCES['z_untrained']} (iteration 0) on the same rows."
+    if any(panel.untrained is not None for panel in panels):
+        return text + f"; where known, beside the same score of the {REFERENCES['z_untrained']} (iteration 0)."
+    return text + "."
+
+
+def _set_caption(out_dir: Path, stem: str, text: str) -> Path:
+    """``captions.md`` in ``out_dir`` with the entry of figure ``stem`` set to ``text``; the other entries (the
+    curves' and the ablation's, written by `render_all`) are kept."""
+    path = out_dir / "captions.md"
+    lines = path.read_text(encoding="utf-8").rstrip("\n").splitlines() if path.exists() else ["# Figure captions", ""]
+    entry = f"- `{stem}`: "
+    lines = [line for line in lines if not line.startswith(entry)] + [entry + text]
+    return _write(path, "\n".join(lines) + "\n")
+
+
 def render_tsne_runs(
     source: str | RunSource,
     out_dir: Path,
@@ -328,8 +400,9 @@ def render_tsne_runs(
     skipped: Sequence[str] = (),
 ) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
     """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``):
-    writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md`` and returns the files and the separation
-    scores by title."""
+    writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md``, sets the figure's entry of ``captions.md``
+    (`_set_caption`) and returns the files and the separation scores by title. A panel whose latents hold
+    ``z_untrained`` shows the untrained encoder's scores beside its own."""
     panels, lines, scores, skipped, with_refs = [], [], {}, list(skipped), []
     source = as_source(source)
     with TemporaryDirectory() as tmp:
@@ -356,6 +429,8 @@ def render_tsne_runs(
             )
     if not panels:
         raise ReportInputError(f"no {artifact} to draw for {env}: " + "; ".join(skipped))
+    untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
+    panels = [replace(panel, untrained=untrained.get(panel.title)) for panel in panels]
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"tsne_{env}"
     figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} ({split} tasks)")
@@ -380,5 +455,6 @@ def render_tsne_runs(
     files = {
         **save_figure(figure, out_dir, stem),
         f"{stem}.md": _write(out_dir / f"{stem}.md", "\n".join(markdown) + "\n"),
+        "captions.md": _set_caption(out_dir, stem, _tsne_caption(env, split, panels)),
     }
     return files, scores

@@ -150,10 +150,30 @@ def to_latex(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+HTML_STYLE = (
+    "table{border-collapse:collapse;margin:1em 0;font-variant-numeric:tabular-nums}"
+    "caption{caption-side:top;text-align:left;max-width:60em;padding-bottom:.5em}"
+    "th,td{padding:.2em .6em}"
+    "thead th{text-align:center;font-weight:normal}"
+    "thead tr:first-child th{border-top:2px solid}"
+    "thead th[rowspan],thead tr:last-child th{border-bottom:1px solid}"
+    "thead th[colspan]{background:linear-gradient(currentColor,currentColor) center bottom/calc(100% - .8em) 1px"
+    " no-repeat}"
+    "tbody th{text-align:left;font-weight:normal}"
+    "td{text-align:right}"
+    "td b{font-weight:bold}"
+    "tbody tr:last-child th,tbody tr:last-child td{border-bottom:2px solid}"
+    "tfoot td{text-align:left;font-size:.85em;padding-top:.4em}"
+)
+"""The HTML tables' embedded style sheet (no external resource): booktabs rules (a heavy top and bottom
+rule, a light rule under the header and a trimmed one under each column group, none between rows),
+row labels left, numbers right-aligned in tabular figures, the caption above, the notes small below."""
+
+
 def to_html(table: Table) -> str:
     """A standalone UTF-8 HTML document (``<meta charset="utf-8">``: MLflow's artifact preview
     and browsers would otherwise guess Latin-1 and show "Â±") holding one ``<table>`` with a
-    two-row header; best cells in ``<b>``."""
+    two-row header; best cells in ``<b>``; styled by the embedded `HTML_STYLE`."""
     n_sub = len(table.subcolumns)
     esc = html.escape
     group_cells = "".join(f'<th colspan="{n_sub}">{esc(group)}</th>' for group in table.groups)
@@ -161,7 +181,7 @@ def to_html(table: Table) -> str:
     lines = [
         "<!DOCTYPE html>",
         '<html lang="en">',
-        f'<head><meta charset="utf-8"><title>{esc(table.caption)}</title></head>',
+        f'<head><meta charset="utf-8"><title>{esc(table.caption)}</title><style>{HTML_STYLE}</style></head>',
         "<body>",
         f'<table id="{esc(table.label)}">',
         f"<caption>{esc(table.caption)}</caption>",

@@ -70,7 +70,7 @@ class Latents:
 
 
 REFERENCES = {"z_untrained": "untrained encoder", "context_features": "raw context features"}
-"""What the learned z's separation is read against, as `harness.studies.study.embed_latents` logs them:
+"""What the learned z's separation is read against, as `harness.latents.embed_run` computes them:
 the iteration-0 agent's posterior means through the same protocol, and the mean transition
 (obs, act, rew, next obs) of the context each z was inferred from."""
 
@@ -144,6 +144,20 @@ class TsnePanel:
     points: np.ndarray  # [K, 2] from ``embed``
     labels: np.ndarray  # [K] task identity
     scores: dict[str, float]  # from ``separation_scores``
+    untrained: dict[str, float] | None = None
+    """The same scores of the untrained encoder's latents on the same rows (``z_untrained``), where known."""
+
+
+def score_text(scores: dict[str, float], untrained: dict[str, float] | None = None) -> str:
+    """A panel's scores under its title: ``silhouette 0.92 (untrained 0.99)`` and the probe accuracy alike, one
+    line each, where the untrained encoder's are known (a high score alone shows little on ML1); else
+    ``silhouette 0.92, probe acc. 1.00``."""
+    if untrained is None:
+        return f"silhouette {scores['silhouette']:.2f}, probe acc. {scores['probe_accuracy']:.2f}"
+    return (
+        f"silhouette {scores['silhouette']:.2f} (untrained {untrained['silhouette']:.2f})\n"
+        f"probe acc. {scores['probe_accuracy']:.2f} (untrained {untrained['probe_accuracy']:.2f})"
+    )
 
 
 def task_key(label: object) -> str:
@@ -155,7 +169,8 @@ def task_key(label: object) -> str:
 
 def plot_tsne(panels: Sequence[TsnePanel], title: str = "t-SNE of latent contexts") -> Figure:
     """One panel per method, one colour per task (the same task, the same colour in every
-    panel, with a key below the panels), the separation scores under each panel's title.
+    panel, with a key below the panels), the separation scores under each panel's title, beside the
+    untrained encoder's where the panel has them (`score_text`).
     Up to 10 tasks use tab10, more tab20 (colours repeat beyond 20; markers then differ)."""
     if not panels:
         raise ReportInputError("no t-SNE panels to draw")
@@ -170,11 +185,7 @@ def plot_tsne(panels: Sequence[TsnePanel], title: str = "t-SNE of latent context
                 mask = panel.labels == task
                 colour, marker = styles[task]
                 axes.scatter(*panel.points[mask].T, s=10, color=colour, marker=marker, label=task_key(task))
-            axes.set_title(
-                f"{figure_text(panel.title)}\nsilhouette {panel.scores['silhouette']:.2f}, "
-                f"probe acc. {panel.scores['probe_accuracy']:.2f}",
-                fontsize=8,
-            )
+            axes.set_title(f"{figure_text(panel.title)}\n{score_text(panel.scores, panel.untrained)}", fontsize=8)
             axes.set_xticks([])
             axes.set_yticks([])
             axes.grid(False)

@@ -11,6 +11,7 @@ UTF-8 charset, the single-seed cells).
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -28,7 +29,7 @@ from reports.cli import main
 from reports.collect import load_curves, load_runs
 from reports.errors import ReportInputError
 from reports.pipeline import render_all
-from reports.render import MISSING, to_html, to_latex, to_markdown
+from reports.render import HTML_STYLE, MISSING, to_html, to_latex, to_markdown
 from reports.stats import difference_of_means_ci, score_matrix, welch_interval
 from reports.tables import build_aggregate, build_table1
 
@@ -163,7 +164,25 @@ def test_load_curves_long_form_one_value_per_step(store: str, runs) -> None:
     ("render", "name"), [(to_markdown, "table1.md"), (to_latex, "table1.tex"), (to_html, "table1.html")]
 )
 def test_table1_matches_golden_in_every_format(runs, render, name: str) -> None:
-    assert render(build_table1(runs)) == (GOLDEN_DIR / name).read_text(encoding="utf-8")
+    text = render(build_table1(runs))
+    if name.endswith(".html"):  # the golden page holds the cells; the style sheet is pinned below
+        text = text.replace(f"<style>{HTML_STYLE}</style>", "", 1)
+    assert text == (GOLDEN_DIR / name).read_text(encoding="utf-8")
+
+
+def test_html_table_embeds_a_booktabs_style_sheet_and_keeps_its_cells(runs) -> None:
+    page = to_html(build_table1(runs))
+    head, body = page.split("</head>")
+    assert head.count("<style>") == 1 and f"<style>{HTML_STYLE}</style>" in head
+    assert not re.search(r"<link|<script|@import|url\(|https?:", page)  # nothing fetched from elsewhere
+    rules = dict(rule.rstrip("}").split("{") for rule in HTML_STYLE.split("}") if rule)
+    assert rules["td"] == "text-align:right" and rules["tbody th"] == "text-align:left;font-weight:normal"
+    assert "border-top:2px solid" in rules["thead tr:first-child th"]  # top rule
+    assert "border-bottom:2px solid" in rules["tbody tr:last-child th,tbody tr:last-child td"]  # bottom rule
+    assert rules["caption"].startswith("caption-side:top") and rules["td b"] == "font-weight:bold"
+    golden = (GOLDEN_DIR / "table1.html").read_text(encoding="utf-8")
+    assert body == golden.split("</head>")[1]  # every cell, bold mark and note as before
+    assert body.count("<td><b>") == 7 and "<td><b>90.00 ± 10.00</b></td>" in body
 
 
 def test_table1_typesetting_caption_label_minus_charset_single_seed(runs) -> None:

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 from mlflow import MlflowClient
 
+from reports import pipeline
 from reports.errors import ReportInputError
 from reports.pipeline import render_tsne
 from reports.tsne import Latents, TsnePanel, embed, plot_tsne, separation_scores
@@ -64,6 +66,61 @@ def test_plot_tsne_one_panel_per_method_with_scores_in_the_title() -> None:
     ]
     colours = [tuple(collection.get_facecolor()[0]) for collection in figure.axes[0].collections]
     assert len(colours) == N_TASKS and len(set(colours)) == N_TASKS  # one colour per task
+
+
+def test_plot_tsne_title_puts_the_untrained_encoders_scores_beside_the_learned_ones() -> None:
+    latents, labels = _clusters(3, 0.3)
+    learned, untrained = {"silhouette": 0.5, "probe_accuracy": 0.75}, {"silhouette": 0.924, "probe_accuracy": 1.0}
+    panels = [
+        TsnePanel("PEARL", embed(latents), labels, learned, untrained),
+        TsnePanel("SFC", embed(latents), labels, learned),
+    ]
+    figure = plot_tsne(panels)
+    assert [axes.get_title().splitlines() for axes in figure.axes] == [
+        ["PEARL", "silhouette 0.50 (untrained 0.92)", "probe acc. 0.75 (untrained 1.00)"],
+        ["SFC", "silhouette 0.50, probe acc. 0.75"],  # no reference in its latents: its scores alone
+    ]
+
+
+def test_render_tsne_runs_titles_and_caption_carry_the_untrained_reference(
+    mlflow_uri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    z, task_index = _clusters(5, 0.3)  # learned: tight clusters
+    z_untrained = np.random.default_rng(6).standard_normal(z.shape)  # untrained: no task structure
+    np.savez(tmp_path / "latents_tsne.npz", z=z, task_index=task_index, split=np.full(z.shape[0], "test"),
+             z_untrained=z_untrained, context_features=z_untrained)  # fmt: skip
+    client = MlflowClient(tracking_uri=mlflow_uri)
+    experiment_id = client.create_experiment("tsne", artifact_location=str(tmp_path / "artifacts"))
+    run_id = client.create_run(experiment_id).info.run_id
+    client.log_artifact(run_id, str(tmp_path / "latents_tsne.npz"))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "captions.md").write_text("# Figure captions\n\n- `curves_ml1`: curves.\n- `tsne_plate-slide`: old.\n")
+    drawn: list[Figure] = []
+
+    def plot_and_keep(panels: list[TsnePanel], title: str) -> Figure:
+        drawn.append(plot_tsne(panels, title))
+        return drawn[-1]
+
+    monkeypatch.setattr(pipeline, "plot_tsne", plot_and_keep)
+    files, scores = pipeline.render_tsne_runs(
+        mlflow_uri, out, "plate-slide", [("PEARL (seed 0)", run_id)], "latents_tsne.npz"
+    )
+    learned, untrained = separation_scores(z, task_index), separation_scores(z_untrained, task_index)
+    assert learned["silhouette"] > 0.9 > 0.2 > untrained["silhouette"]  # the two differ where it matters
+    assert scores == {"PEARL (seed 0)": learned}
+    (axes,) = drawn[0].axes
+    assert axes.get_title().splitlines()[1:] == [
+        f"silhouette {learned['silhouette']:.2f} (untrained {untrained['silhouette']:.2f})",
+        f"probe acc. {learned['probe_accuracy']:.2f} (untrained {untrained['probe_accuracy']:.2f})",
+    ]
+    captions = files["captions.md"].read_text(encoding="utf-8").splitlines()
+    assert captions[:3] == ["# Figure captions", "", "- `curves_ml1`: curves."]  # render_all's entries kept
+    assert len(captions) == 4 and captions[3].startswith(
+        "- `tsne_plate-slide`: t-SNE of latent contexts on Plate-Slide"
+    )
+    assert "48 points over 4 tasks per panel" in captions[3]  # 4 tasks x 12 trials
+    assert "beside the same score of the untrained encoder (iteration 0) on the same rows" in captions[3]
 
 
 def _save_latents(path: Path, spread: float) -> Path:

@@ -4,9 +4,9 @@
   tasks) × seeds 0 1 2 → Table 1, aggregates, learning curves (Figs. 2–5).
 - ``ablation``: MetaCARD with and without L_CARD (variants ``default``, ``no-lcard``; ``--variants``
   adds e.g. ``full``) → Fig. 7.
-- ``tsne``: MetaCARD, PEARL, SFC, CCM (those registered) on faucet-close → each finished run's
-  checkpoint is meta-tested again with many trials on 10 test tasks, the posterior means are
-  logged as ``latents_tsne.npz`` and embedded → Fig. 6 with separation scores.
+- ``tsne``: MetaCARD, PEARL, SFC, CCM (those registered) on plate-slide → each finished run's
+  checkpoint is meta-tested again with many trials on 10 test tasks (`harness.latents`), the
+  posterior means are logged as ``latents_tsne.npz`` and embedded → Fig. 6 with separation scores.
 
 Each study runs its grid (`harness.studies.executors.run_grid`: FINISHED cells are reused, interrupted
 ones resume, a failing cell fails alone), renders what finished into ``reports/out/<study>/``
@@ -23,7 +23,7 @@ import os
 import sys
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
@@ -46,7 +46,11 @@ STUDY_NAMES = ("paper_table", "ablation", "tsne")
 SUITES = {"ml1": ML1_ENVS, "mujoco": MUJOCO_ENVS}
 ABLATION_VARIANTS = (DEFAULT_VARIANT, "no-lcard")
 TSNE_METHODS = ("metacard", "pearl", "sfc", "ccm")
-TSNE_ENV = "faucet-close"
+TSNE_ENV = "plate-slide"  # the paper's Fig. 6 used faucet-close, whose goal the first observation reveals
+TSNE_TRIALS = {"smoke": 2}
+"""Default ``tsne_trials`` by budget, else `TSNE_TRIALS_DEFAULT`. Smoke: 2, the fewest latents per task the
+separation scores take: an ML1 smoke run then embeds in about 20 s of one core (20 trials: over 3 minutes)."""
+TSNE_TRIALS_DEFAULT = 20
 TSNE_ARTIFACT = "latents_tsne.npz"
 REPORT_DIR = Path("reports") / "out"
 
@@ -61,7 +65,7 @@ class StudyOptions:
     methods: tuple[str, ...] | None = None
     """Default: paper_table every registered method; ablation metacard; tsne those of `TSNE_METHODS` registered."""
     envs: tuple[str, ...] | None = None
-    """Default: the suite's tasks (tsne: faucet-close)."""
+    """Default: the suite's tasks (tsne: `TSNE_ENV`)."""
     variants: tuple[str, ...] | None = None
     """Method variants of every cell; default: ablation `ABLATION_VARIANTS`, the others ``default``."""
     suite: str = "ml1"
@@ -81,8 +85,9 @@ class StudyOptions:
     """Dotted config overrides for every cell, as ``harness run --set``."""
     fresh: bool = False
     """Retrain every cell even if an identical run finished (and recompute t-SNE latents)."""
-    tsne_trials: int = 20
-    """tsne: independent protocol trials per test task, i.e. latent points per task."""
+    tsne_trials: int | None = None
+    """tsne: independent protocol trials per test task, i.e. latent points per task; default by budget
+    (`TSNE_TRIALS`: smoke 2, else 20)."""
     device: str = "cpu"
     """Where every cell trains (docs/device.md); not part of the cells' config hashes."""
     precision: str = "fp32"
@@ -95,6 +100,12 @@ class StudyOptions:
     batch_seeds: bool | None = None
     """Train the seeds of each cell together in one job, as one batched agent
     (`harness.studies.executors.run_grid`); None: on when the study's device is a CUDA device."""
+
+    def trials_per_task(self) -> int:
+        """``tsne_trials`` with its default for the budget resolved."""
+        if self.tsne_trials is not None:
+            return self.tsne_trials
+        return TSNE_TRIALS.get(self.budget, TSNE_TRIALS_DEFAULT)
 
     def seeds_batched(self) -> bool:
         """``batch_seeds`` with its default resolved (``device="auto"`` by `resolve_device`)."""
@@ -351,68 +362,21 @@ class EmbedJob:
 
 
 def embed_latents(job: EmbedJob) -> str:
-    """Load a finished run's checkpoint artifact, run the meta-test protocol ``num_trials`` times
-    on its first ``num_tasks`` test tasks and log the posterior means as ``latents_tsne.npz``
-    (keys as ``latents.npz``: z [K, Z], task_index [K], split [K]; K = tasks × trials).
-
-    Two references for the separation score (on ML1 the context's observations carry the
-    task's object positions, so separation alone shows little): ``context_features`` [K, 2·O + A + 1],
-    the mean transition of the context each z was inferred from (`harness.training.protocol.context_features`),
-    and ``z_untrained`` [K, Z], the same protocol and streams run by the run's iteration-0 agent
-    (same seed, no checkpoint loaded). The second doubles the step's cost."""
-    import numpy as np
-    import torch
+    """Download a finished run's checkpoint artifact, embed its first ``num_tasks`` test tasks
+    ``num_trials`` times (`harness.latents.embed_run`) and log the latents as ``latents_tsne.npz``
+    (keys as ``latents.npz``: z [K, Z], task_index [K], split [K]; K = tasks × trials), with the two
+    references of the separation score: ``context_features`` [K, 2·O + A + 1] and ``z_untrained`` [K, Z]."""
     from mlflow.tracking import MlflowClient
 
-    from harness.config.registry import get_method
-    from harness.store import checkpoint
-    from harness.suites import make_suite
-    from harness.training.protocol import evaluate
-    from harness.training.vec_env import VecMetaEnv
-    from metacard.core.config import json_hash
-    from metacard.core.seeding import numpy_stream, seed_torch_init, torch_stream
+    from harness.latents import embed_run
 
-    cfg = job.config
-    torch.set_num_threads(cfg.threads)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     client = MlflowClient(job.tracking_uri)
     with TemporaryDirectory() as tmp:
         # weights-only (checkpoint.load): an artifact written by anyone with access to the server runs no code
-        meta, state = checkpoint.load(Path(client.download_artifacts(job.run_id, "checkpoints/checkpoint.pt", tmp)))
-        saved = json_hash(meta.config)
-        if saved != cfg.config_hash or meta.config_hash != saved:
-            raise ValueError(f"checkpoint of run {job.run_id} holds config {saved}, not {cfg.config_hash}")
-        suite = make_suite(cfg.env, cfg.seed, cfg.suite)
-        tasks = suite.test_tasks[: job.num_tasks]
-        envs = [suite.make_env() for _ in tasks]
-        agent = get_method(cfg.method).build(
-            cfg.algo, envs[0].obs_dim, envs[0].act_dim, torch_stream(cfg.seed, "train")
-        )
-        agent.load_state_dict(state["agent"])
-        seed_torch_init(cfg.seed)  # as harness.run before its build: the run's weights at iteration 0
-        untrained = get_method(cfg.method).build(
-            cfg.algo, envs[0].obs_dim, envs[0].act_dim, torch_stream(cfg.seed, "train")
-        )
-        vec = VecMetaEnv(envs, cfg.horizon)
-        protocol = replace(cfg.protocol, num_trials=job.num_trials)
-        try:
-            # own streams: the same run always gives the same points, whatever else was evaluated
-            res, ref = (
-                evaluate(a, vec, tasks, protocol, numpy_stream(cfg.seed, "tsne"), torch_stream(cfg.seed, "tsne_act"))
-                for a in (agent, untrained)
-            )
-        finally:
-            vec.close()
-        path = Path(tmp) / TSNE_ARTIFACT
-        np.savez(
-            path,
-            z=res.latents,
-            task_index=res.task_index,
-            split=np.full(len(res.task_index), "test"),
-            context_features=res.context_features,
-            z_untrained=ref.latents,
-        )
-        client.log_artifact(job.run_id, str(path))
+        path = Path(client.download_artifacts(job.run_id, "checkpoints/checkpoint.pt", tmp))
+        latents = embed_run(job.config, path, job.num_trials, job.num_tasks, f"checkpoint of run {job.run_id}")
+        client.log_artifact(job.run_id, str(latents.save(Path(tmp) / TSNE_ARTIFACT)))
     client.log_batch(job.run_id, tags=_tsne_tags(job))
     return job.run_id
 
@@ -432,7 +396,7 @@ def _embed_all(uri: str, results: list[CellResult], opts: StudyOptions, executor
     for res in results:
         if res.run_id is None:
             continue
-        job = EmbedJob(res.cell.config, res.run_id, uri, opts.tsne_trials, opts.tsne_tasks)
+        job = EmbedJob(res.cell.config, res.run_id, uri, opts.trials_per_task(), opts.tsne_tasks)
         tags = client.get_run(res.run_id).data.tags
         if not opts.fresh and all(tags.get(t.key) == t.value for t in _tsne_tags(job)):
             continue  # embedded before with the same counts
@@ -440,22 +404,32 @@ def _embed_all(uri: str, results: list[CellResult], opts: StudyOptions, executor
         names.append(res.cell.name)
     if not jobs:
         return []
-    print(f"t-SNE latents: {len(jobs)} run(s), {opts.tsne_trials} trials × {opts.tsne_tasks} test tasks", flush=True)
-    return [o for o in executor.map(embed_latents, jobs, names, _embed_progress(len(jobs), opts)) if not o.ok]
+    return [o for o in executor.map(embed_latents, jobs, names, _embed_progress(jobs, opts)) if not o.ok]
 
 
-def _embed_progress(total: int, opts: StudyOptions) -> Any:
-    """One stderr line per embedded run (each meta-tests ``tsne_trials`` × ``tsne_tasks`` trials; the whole
-    step took ~145 s on ML1 for four methods without a word); None without progress."""
+def _embed_progress(jobs: list[EmbedJob], opts: StudyOptions) -> Any:
+    """Progress of the embedding step on stderr: a line when it starts, then one per run embedded (or
+    failed) with its own wall time and the seconds since the step began; None without progress."""
     if not opts.progress:
         return None
-    width = len(str(total))
+    total, width, start = len(jobs), len(str(len(jobs))), time.perf_counter()
+    print(
+        f"t-SNE latents: {total} run(s), {jobs[0].num_trials} trials × {jobs[0].num_tasks} test tasks each",
+        file=sys.stderr,
+        flush=True,
+    )
 
     def show(index: int, outcome: Outcome) -> None:
         del index  # the outcome names its run
-        detail = f"failed: {outcome.error}" if outcome.error else f"embedded ({outcome.wall_s:.1f} s)"
-        print(f"t-SNE latents [{len(done) + 1:>{width}}/{total}] {outcome.name}: {detail}", file=sys.stderr, flush=True)
         done.append(outcome.name)
+        detail = f"failed: {outcome.error}" if outcome.error else "embedded"
+        elapsed = time.perf_counter() - start
+        print(
+            f"t-SNE latents [{len(done):>{width}}/{total}] {outcome.name}: {detail}"
+            f" ({outcome.wall_s:.1f} s; {elapsed:.1f} s elapsed)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     done: list[str] = []
     return show

@@ -5,8 +5,9 @@ from __future__ import annotations
 import sys
 import tempfile
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import optuna
@@ -16,7 +17,10 @@ from optuna.trial import FrozenTrial, TrialState
 
 from harness.studies.tuning.space import TuneSpec
 from harness.studies.tuning.storage import storage_label
-from harness.studies.tuning.tracking import now_ms
+from harness.studies.tuning.tracking import child_runs, now_ms
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def log_best(client: MlflowClient, parent_id: str, study: optuna.Study) -> FrozenTrial | None:
@@ -109,11 +113,87 @@ def summarise(client: MlflowClient, parent_id: str, study: optuna.Study, spec: T
                 metrics=[Metric(f"importance/{n}", float(v), now_ms(), len(complete)) for n, v in importances.items()],
             )
             client.log_dict(parent_id, importances, "importance.json")
-    log_plots(client, parent_id, study, len(complete), bool(importances), any(t.intermediate_values for t in trials))
+    log_plots(client, parent_id, study, len(complete), bool(importances), spec.metric)
+
+
+@dataclass(frozen=True)
+class RunCurve:
+    """One harness run of a trial: its meta-test metric against its own env steps."""
+
+    trial: int
+    state: TrialState
+    value: float | None
+    """The trial's objective (None unless it completed)."""
+    env: str
+    seed: int
+    env_steps: np.ndarray
+    """[E] env steps of the run's evaluations, increasing."""
+    values: np.ndarray
+    """[E] the metric at those steps."""
+
+
+def run_curves(client: MlflowClient, study: optuna.Study, metric: str) -> list[RunCurve]:
+    """The learning curve of every harness run of every trial (pruned and failed ones too, as far as they
+    got), by trial number, env and seed. A step logged twice keeps its later value, as MLflow's latest metric."""
+    curves = []
+    for trial in study.get_trials(deepcopy=False):
+        trial_run = trial.user_attrs.get("mlflow_run_id")
+        if trial_run is None:
+            continue
+        for run in child_runs(client, trial_run):
+            history = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: (m.timestamp, m.step))
+            by_step = {m.step: m.value for m in history}
+            if not by_step:
+                continue
+            steps = np.array(sorted(by_step))
+            value = float(trial.value) if trial.state == TrialState.COMPLETE and trial.value is not None else None
+            curves.append(
+                RunCurve(
+                    trial.number,
+                    trial.state,
+                    value,
+                    run.data.tags["env"],
+                    int(run.data.tags["seed"]),
+                    steps,
+                    np.array([by_step[s] for s in steps], float),
+                )
+            )
+    return sorted(curves, key=lambda c: (c.trial, c.env, c.seed))
+
+
+def plot_run_curves(curves: list[RunCurve], metric: str) -> Figure:
+    """One panel per env (returns of different tasks are not comparable), one line per harness run against
+    its env steps; a completed trial's runs coloured by its objective, the others grey and dashed.
+
+    Not the pruner's intermediate values, which are means over the runs started so far, indexed by the
+    trial's evaluation count: they restart at every new run and drop where the second seed begins."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    envs = sorted({c.env for c in curves})
+    values = [c.value for c in curves if c.value is not None]
+    norm = Normalize(min(values), max(values) if max(values) > min(values) else min(values) + 1) if values else None
+    cmap = colormaps["viridis"]
+    figure = Figure(figsize=(max(4.8, 4.0 * len(envs)), 3.4), layout="constrained")
+    for axes, env in zip(figure.subplots(1, len(envs), squeeze=False)[0], envs, strict=True):
+        for c in (c for c in curves if c.env == env):
+            done = c.value is not None and norm is not None
+            colour, style = (cmap(norm(c.value)), "-") if done else ("0.6", "--")
+            axes.plot(c.env_steps, c.values, style, color=colour, linewidth=1.0, marker=".", markersize=3)
+        axes.set_title(f"{env}: one line per trial and seed", fontsize=9)
+        axes.set_xlabel("env steps (of each run)")
+        axes.set_ylabel(metric)
+    if norm is not None:
+        figure.colorbar(ScalarMappable(norm, cmap), ax=figure.axes, label="trial objective")
+    trials = len({c.trial for c in curves})
+    figure.suptitle(f"Learning curves of {trials} trial(s); grey dashed: pruned, failed or running", fontsize=9)
+    return figure
 
 
 def log_plots(
-    client: MlflowClient, parent_id: str, study: optuna.Study, num_complete: int, importances: bool, curves: bool
+    client: MlflowClient, parent_id: str, study: optuna.Study, num_complete: int, importances: bool, metric: str
 ) -> None:
     import matplotlib
 
@@ -121,8 +201,13 @@ def log_plots(
     import matplotlib.pyplot as plt
     from optuna.visualization import matplotlib as vis
 
+    with tempfile.TemporaryDirectory() as d:
+        curves = run_curves(client, study, metric)
+        if curves:
+            path = Path(d) / "learning_curves.png"
+            plot_run_curves(curves, metric).savefig(path, dpi=100, bbox_inches="tight")
+            client.log_artifact(parent_id, str(path), "plots")
     plots = {"optimization_history": (vis.plot_optimization_history, num_complete >= 1)}
-    plots["intermediate_values"] = (vis.plot_intermediate_values, curves)
     plots["parallel_coordinate"] = (vis.plot_parallel_coordinate, num_complete >= 2)
     plots["param_importances"] = (vis.plot_param_importances, importances)
     with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():

@@ -46,7 +46,7 @@ def smoke(session: nox.Session) -> None:
 def paper_table(session: nox.Session) -> None:
     """Table 1 and Figs. 2-5: every method x ML1 tasks x seeds 0 1 2 (reused when finished); docs/studies.md.
     With ``-- --results results/small`` it trains nothing: Table 1, the adaptation gain, the curves and Fig. 7
-    from the committed dataset (plus ``--tracking-uri`` to add a store), and Fig. 6 on faucet-close where its
+    from the committed dataset (plus ``--tracking-uri`` to add a store), and Fig. 6 on plate-slide where its
     latents are in the dataset."""
     if "--results" not in session.posargs:
         session.run(PY, "-m", "harness.cli", "study", "paper_table", *session.posargs)
@@ -55,7 +55,8 @@ def paper_table(session: nox.Session) -> None:
     tsne = [a for a in session.posargs if a not in ("--envs",)]
     results = tsne[tsne.index("--results") : tsne.index("--results") + 2]
     out = tsne[tsne.index("--out") : tsne.index("--out") + 2] if "--out" in tsne else []
-    session.run(PY, "-m", "reports", "tsne", *results, *out, "--env", "faucet-close", success_codes=[0, 2])
+    # plate-slide, not the paper's faucet-close: faucet-close's first observation reveals its goal
+    session.run(PY, "-m", "reports", "tsne", *results, *out, "--env", "plate-slide", success_codes=[0, 2])
 
 
 @nox.session
@@ -66,7 +67,8 @@ def ablation(session: nox.Session) -> None:
 
 @nox.session
 def tsne(session: nox.Session) -> None:
-    """Fig. 6: t-SNE of latent contexts on faucet-close, with separation scores."""
+    """Fig. 6: t-SNE of latent contexts on plate-slide (``-- --envs faucet-close`` for the paper's task), with
+    separation scores beside the untrained encoder's."""
     session.run(PY, "-m", "harness.cli", "study", "tsne", *session.posargs)
 
 
@@ -90,6 +92,15 @@ def bench(session: nox.Session) -> None:
     session.run(PY, "bench/collect_speed.py", *quick, *device)
     session.run(PY, "bench/grad_steps.py", *args)
     session.run(PY, "bench/seed_batch.py", *quick, *device)
+
+
+@nox.session
+def cluster(session: nox.Session) -> None:
+    """The cluster path on this machine, over loopback (bench/cluster.py): PostgreSQL, an MLflow server on it, a
+    Dask scheduler and workers; a study with a worker killed mid-cell, a tuning study on PostgreSQL with a worker
+    killed mid-trial, concurrent runs on one SQLite store. Needs PostgreSQL's programs and the ``[cluster]`` extra;
+    not part of ``tests``. About 20 min on 2 busy cores; ``nox -s cluster -- --quick`` checks the bench itself."""
+    session.run(PY, "bench/cluster.py", *session.posargs)
 
 
 @nox.session

@@ -19,6 +19,7 @@ from harness.store.tracking import user_name
 from harness.studies.tune import Fixed, Range, parse_space
 from harness.studies.tuning import reporting
 from harness.studies.tuning import storage as tune_storage
+from tests.helpers import one_line_stderr
 
 STUDY = "metacard-point-robot-wind-smoke"  # a dynamics family: λ acts (φ(s', z) with f and h)
 TINY = ["--set", "schedule.num_iterations=1", "--set", "schedule.num_train_steps_per_itr=2"]
@@ -63,12 +64,6 @@ def tuner(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, _mlflow_template: Pat
     return Tuner(tmp_path)
 
 
-def _err(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "Traceback" not in err
-    return err
-
-
 def test_study_stores_trials_and_nests_one_mlflow_run_per_trial_under_the_parent(
     tuner: Tuner, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -103,10 +98,43 @@ def test_study_stores_trials_and_nests_one_mlflow_run_per_trial_under_the_parent
     best = tuner.client.download_artifacts(parent.info.run_id, "best_params.json", str(tuner.tmp))
     assert json.loads(Path(best).read_text())["params"] == tuner.study().best_params
     plots = {a.path for a in tuner.client.list_artifacts(parent.info.run_id, "plots")}
-    assert {"plots/optimization_history.png", "plots/parallel_coordinate.png"} <= plots
+    assert {"plots/optimization_history.png", "plots/parallel_coordinate.png", "plots/learning_curves.png"} <= plots
     assert "best/value" in parent.data.metrics  # importances of 2 trials would be noise: refused, and said so
     assert not any(key.startswith("importance/") for key in parent.data.metrics)
     assert parent.data.tags["importance_skipped"] == "2 complete trial(s); fANOVA needs at least 10"
+
+
+def test_learning_curves_plot_each_run_of_each_trial_against_its_env_steps(mlflow_uri: str, tmp_path: Path) -> None:
+    client = MlflowClient(mlflow_uri)
+    experiment_id = client.create_experiment("fake-tune", artifact_location=str(tmp_path / "artifacts"))
+    study = optuna.create_study(direction="maximize")  # in memory: two complete trials, one pruned
+    for number, (state, seeds, evals) in enumerate([("COMPLETE", 2, 3), ("COMPLETE", 2, 3), ("PRUNED", 2, 1)]):
+        trial_run = client.create_run(experiment_id, tags={"tune_role": "trial"}).info.run_id
+        for seed in range(seeds):
+            tags = {"mlflow.parentRunId": trial_run, "tune_role": "run", "env": ENV, "seed": str(seed)}
+            run = client.create_run(experiment_id, tags=tags).info.run_id
+            for i in range(evals):  # each run's evaluations at its own env steps 150, 300, 450
+                client.log_metric(run, METRIC, 10.0 * number + seed + i, step=150 * (i + 1))
+        value = 10.0 * number + 2.0 if state == "COMPLETE" else None
+        # the pruner's view: evaluation index across the runs, 0-5 for 2 seeds x 3 evaluations
+        pruner = {k: float(k) for k in range(seeds * evals)}
+        attrs = {"mlflow_run_id": trial_run}
+        study.add_trial(
+            optuna.trial.create_trial(
+                state=TrialState[state], value=value, intermediate_values=pruner, user_attrs=attrs
+            )
+        )
+
+    curves = reporting.run_curves(client, study, METRIC)
+    assert [(c.trial, c.seed) for c in curves] == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    figure = reporting.plot_run_curves(curves, METRIC)
+    (axes,) = (a for a in figure.axes if a.get_lines())  # one env, one panel (the other axes: the colour bar)
+    lines = axes.get_lines()
+    assert [line.get_xdata().tolist() for line in lines] == [[150, 300, 450]] * 4 + [[150]] * 2  # env steps, no 0-5
+    assert [line.get_ydata().tolist() for line in lines[:2]] == [[0, 1, 2], [1, 2, 3]]  # seed 1 starts over at 150
+    assert [line.get_linestyle() for line in lines] == ["-"] * 4 + ["--"] * 2  # pruned: dashed
+    assert lines[0].get_color() == lines[1].get_color() != lines[2].get_color()  # coloured by trial objective
+    assert axes.get_xlabel() == "env steps (of each run)" and axes.get_ylabel() == METRIC
 
 
 def test_export_best_writes_a_preset_that_run_preset_applies(tuner: Tuner, capsys: pytest.CaptureFixture[str]) -> None:
@@ -131,7 +159,7 @@ def test_export_best_writes_a_preset_that_run_preset_applies(tuner: Tuner, capsy
 
     capsys.readouterr()
     assert main(["run", "--method", "pearl", "--env", "point-robot", "--preset", "best"]) == 2
-    assert "was saved for method 'metacard', not 'pearl'" in _err(capsys)
+    assert "was saved for method 'metacard', not 'pearl'" in one_line_stderr(capsys)
 
 
 def test_restarting_the_command_continues_the_same_study_and_parent_run(
@@ -149,7 +177,7 @@ def test_restarting_the_command_continues_the_same_study_and_parent_run(
 
     capsys.readouterr()
     tuner("--trials", "1", "--space", "lambda=0:0.5", code=2)
-    assert "was created with other settings (space:" in _err(capsys)
+    assert "was created with other settings (space:" in one_line_stderr(capsys)
 
 
 @pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
@@ -235,7 +263,7 @@ def test_invalid_search_spaces_are_refused_with_one_line(
 ) -> None:
     args = space if space[0].startswith("--") else ["--space", *space]
     tuner("--trials", "1", *args, code=2)
-    assert needle in _err(capsys)
+    assert needle in one_line_stderr(capsys)
     assert not (tuner.tmp / "optuna.db").exists()  # refused before anything was created
 
 
@@ -264,7 +292,7 @@ def test_a_named_lambda_is_refused_where_phi_has_no_z_and_accepted_with_variant_
     tuner: Tuner, capsys: pytest.CaptureFixture[str], env: str
 ) -> None:
     tuner("--env", env, "--space", "lambda=0:1", "--trials", "0", code=2)
-    err = _err(capsys)
+    err = one_line_stderr(capsys)
     assert "--space lambda: algo.lam has no effect" in err and "phi_uses_z = false" in err
     assert not (tuner.tmp / "optuna.db").exists() or not optuna.get_all_study_names(tuner.storage())
     tuner("--env", env, "--space", "lambda=0:1", "--trials", "0", "--variant", "full")
@@ -310,3 +338,10 @@ def test_trial_seeds_train_a_trials_seeds_together_for_the_same_value(
     expected = [a0, (a0 + b0) / 2, (a1 + b0) / 2, (a1 + b1) / 2]
     assert list(together.intermediate_values.values()) == pytest.approx(expected, rel=1e-9)
     assert expected[-1] == pytest.approx(together.value, rel=1e-9)
+
+
+def test_a_bare_postgresql_url_without_its_driver_names_the_one_to_use() -> None:
+    # SQLAlchemy 2.1 reads postgresql:// as psycopg 3; the [cluster] extra installs psycopg2, so the error says
+    # which URL works with it (no server is reached: the driver import fails first).
+    with pytest.raises(tune_storage.TrackingError, match=r"postgresql\+psycopg2://.*\[cluster\]"):
+        tune_storage.open_storage("postgresql://harness:pw@127.0.0.1:1/optuna")

@@ -79,6 +79,7 @@ __all__ = [
     "drop_inert",
     "open_storage",
     "parse_space",
+    "sigterm_as_interrupt",
     "storage_label",
     "tune",
     "validate",
@@ -86,7 +87,7 @@ __all__ = [
 
 
 @contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
+def sigterm_as_interrupt() -> Iterator[None]:
     """``kill PID`` fails the running trial and marks its MLflow runs KILLED, like Ctrl-C."""
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -135,7 +136,7 @@ def _worker_entry(share: _Share) -> None:
 
     torch.set_num_threads(1)
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             _work(share)
     except KeyboardInterrupt:
         sys.exit(130)
@@ -172,7 +173,7 @@ def tune(spec: TuneSpec, opts: StudyOptions) -> TuneResult:
     ctx = multiprocessing.get_context("spawn")  # fork would share sqlite connections and torch's thread pools
     procs = {s.worker: ctx.Process(target=_worker_entry, args=(s,), name=f"tune-worker-{s.worker}") for s in shares[1:]}
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             for p in procs.values():
                 p.start()
             if shares:

@@ -50,7 +50,8 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
     """An RDB storage with heartbeats; a dead worker's RUNNING trial is failed, then re-queued."""
     if "://" not in url:
         raise ValueError(
-            f"--storage expects a database URL like sqlite:///optuna.db or postgresql://host/db, got {url!r}"
+            "--storage expects a database URL like sqlite:///optuna.db or postgresql+psycopg2://user@host/db,"
+            f" got {url!r}"
         )
     engine_kwargs: dict[str, Any] = {}
     if url.startswith("sqlite:///"):
@@ -70,6 +71,9 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
             )
     except Exception as e:  # noqa: BLE001 - sqlalchemy and driver errors vary by backend
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if url.startswith("postgresql://") and "import" in first.lower():
+            # SQLAlchemy 2.1 maps a bare postgresql:// to psycopg 3; the [cluster] extra installs psycopg2
+            first += "; name the driver (postgresql+psycopg2://...) and install it: pip install -e '.[cluster]'"
         raise TrackingError(f"cannot open Optuna storage {storage_label(url)}: {first}") from None
 
 

@@ -359,7 +359,16 @@ def _add_reproduce_parser(sub: Any) -> None:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from harness.reproduce import DIFFERENT, IDENTICAL, compare, config_of, host_differences, report, rerun_evaluations
+    from harness.reproduce import (
+        DIFFERENT,
+        IDENTICAL,
+        NOT_LOGGED,
+        compare,
+        config_of,
+        host_differences,
+        report,
+        rerun_evaluations,
+    )
     from harness.studies.report import read_record
 
     record = read_record(args.file)
@@ -376,6 +385,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     wrong = sorted({f"{c.metric} at evaluation {c.evaluation}" for c in comparisons if c.verdict == DIFFERENT})
     named = f": {', '.join(wrong[:4])}{' …' if len(wrong) > 4 else ''}" if wrong else ""
     tol = "" if verdict == IDENTICAL else " (relative tolerance 1e-6)"
+    dropped = sorted({c.metric for c in comparisons if c.verdict == NOT_LOGGED})
+    if dropped:
+        print(f"{NOT_LOGGED} (compared nowhere): {', '.join(dropped)}")
     print(f"{verdict}{tol}{named}{where}")
     return 1 if verdict == DIFFERENT else 0
 

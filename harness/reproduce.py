@@ -23,6 +23,10 @@ from metacard.core.config import flatten
 TOLERANCE = 1e-6
 """Relative difference under which two values count as the same result computed in another order."""
 IDENTICAL, CLOSE, DIFFERENT = "identical", "within tolerance", "different"
+NOT_LOGGED = "not logged by this code"
+TABLE_METRICS = ("eval/train/success_rate", "eval/test/success_rate", "eval/train/return", "eval/test/return")
+"""What Table 1 and the curves read. A record's other metric that this code no longer logs (a diagnostic dropped
+as constant on a task, say) is reported as `NOT_LOGGED`, not as a difference; one of these missing is different."""
 
 
 class ReproduceError(ValueError):
@@ -77,6 +81,8 @@ class Comparison:
     @property
     def verdict(self) -> str:
         a, b = self.reference, self.rerun
+        if a is not None and b is None and self.metric not in TABLE_METRICS:
+            return NOT_LOGGED
         if a is None or b is None:
             return IDENTICAL if a is b else DIFFERENT
         if a == b or (math.isnan(a) and math.isnan(b)):
@@ -137,7 +143,7 @@ def report(record: Mapping[str, Any], comparisons: list[Comparison], echo: Calla
         ref = "—" if c.reference is None else f"{c.reference:.6g}"
         new = "—" if c.rerun is None else f"{c.rerun:.6g}"
         diff = "" if c.reference is None or c.rerun is None else f"{c.rerun - c.reference:+.3g}"
-        mark = "" if c.verdict == IDENTICAL else "  <-" if c.verdict == DIFFERENT else "  ~"
+        mark = {IDENTICAL: "", DIFFERENT: "  <-", NOT_LOGGED: "  (not logged)"}.get(c.verdict, "  ~")
         echo(f"{c.evaluation:>4}  {c.env_steps:>9}  {c.metric:<38} {ref:>14} {new:>14} {diff:>11}{mark}")
     verdicts = {c.verdict for c in comparisons}
     return DIFFERENT if DIFFERENT in verdicts else CLOSE if CLOSE in verdicts else IDENTICAL

@@ -168,6 +168,29 @@ def test_reproduce_names_the_edited_metric_and_exits_1(tmp_path: Path, capsys: p
     assert "eval/train/return" not in last
 
 
+def test_reproduce_sets_apart_a_diagnostic_this_code_no_longer_logs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Meta-World diagnostics a task hard-codes stopped being logged; the learning numbers are still compared.
+    record = read_record(SAC_POINT_ROBOT)
+    n = len(record["evaluations"]["env_steps"])
+    record["evaluations"]["metrics"]["eval/test/max_grasp_success"] = [1.0] * n
+    edited = _write(tmp_path / "seed0.json", dumps(record))
+    assert harness_main(["reproduce", str(edited), "--evals", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-2] == "not logged by this code (compared nowhere): eval/test/max_grasp_success"
+    assert lines[-1].startswith("identical")
+
+
+def test_a_table_metric_missing_from_the_rerun_is_different() -> None:
+    from harness.reproduce import DIFFERENT, NOT_LOGGED, Comparison
+
+    assert Comparison(1, 150, "eval/test/success_rate", 0.5, None).verdict == DIFFERENT
+    assert Comparison(1, 150, "eval/test/return", 3.0, None).verdict == DIFFERENT
+    assert Comparison(1, 150, "eval/test/max_near_object", 0.3, None).verdict == NOT_LOGGED
+    assert Comparison(1, 150, "eval/test/max_near_object", None, 0.3).verdict == DIFFERENT
+
+
 def test_reproduce_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     record = read_record(SAC_POINT_ROBOT)
     record["config_hash"] = "0" * 16

@@ -359,3 +359,14 @@ def test_server_failing_mid_run_exits_2_in_one_line_and_the_same_command_finishe
     assert [v for _, v in progress] == [1, 2, 3, 4]
     returns = sorted(m.step for m in client.get_metric_history(run.info.run_id, "eval/test/return"))
     assert returns == [s for s, _ in progress]
+
+
+def test_every_client_the_studies_make_carries_the_deadline(no_http_env: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    from harness.store.tracking import client
+
+    monkeypatch.setenv(DEADLINE_ENV, "20")
+    made = client("http://127.0.0.1:5000")
+    assert made.tracking_uri == "http://127.0.0.1:5000"
+    assert os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] == "1"  # the retries `apply_deadline` fits to 20 s
+    source = "\n".join(p.read_text() for p in (Path(__file__).parents[1] / "harness" / "studies").rglob("*.py"))
+    assert "MlflowClient(" not in source  # made through `client`, never directly

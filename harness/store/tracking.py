@@ -127,6 +127,13 @@ def apply_deadline(uri: str) -> None:
         os.environ.setdefault(name, value)
 
 
+def client(uri: str) -> MlflowClient:
+    """An `MlflowClient` of ``uri`` whose HTTP calls end within the deadline (`apply_deadline`): every client
+    outside a run's own tracker (study embeddings, tuning bookkeeping) is made here."""
+    apply_deadline(uri)
+    return MlflowClient(tracking_uri=uri)
+
+
 _T = TypeVar("_T")
 RETRIED_STATUS = frozenset({408, 429})
 

@@ -29,6 +29,7 @@ from tempfile import TemporaryDirectory
 from typing import Any
 
 from harness.config.registry import method_names
+from harness.store import tracking
 from harness.store.tracking import default_tracking_uri, report_experiment_name
 from harness.studies import report
 from harness.studies.executors import (
@@ -366,12 +367,10 @@ def embed_latents(job: EmbedJob) -> str:
     ``num_trials`` times (`harness.latents.embed_run`) and log the latents as ``latents_tsne.npz``
     (keys as ``latents.npz``: z [K, Z], task_index [K], split [K]; K = tasks × trials), with the two
     references of the separation score: ``context_features`` [K, 2·O + A + 1] and ``z_untrained`` [K, Z]."""
-    from mlflow.tracking import MlflowClient
-
     from harness.latents import embed_run
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    client = MlflowClient(job.tracking_uri)
+    client = tracking.client(job.tracking_uri)
     with TemporaryDirectory() as tmp:
         # weights-only (checkpoint.load): an artifact written by anyone with access to the server runs no code
         path = Path(client.download_artifacts(job.run_id, "checkpoints/checkpoint.pt", tmp))
@@ -389,9 +388,7 @@ def _tsne_tags(job: EmbedJob) -> list[Any]:
 
 def _embed_all(uri: str, results: list[CellResult], opts: StudyOptions, executor: Any) -> list[Outcome]:
     """Embed every finished cell not embedded yet with these trial/task counts; the failures."""
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(uri)
+    client = tracking.client(uri)
     jobs, names = [], []
     for res in results:
         if res.run_id is None:

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 import optuna
-from mlflow.tracking import MlflowClient
 from optuna.trial import FrozenTrial
 
 from harness.store.tracking import TrackingError
+from harness.store.tracking import client as tracking_client
 from harness.studies.tuning.options import StudyOptions
 from harness.studies.tuning.space import TuneSpec
 from harness.studies.tuning.tracking import child_runs, set_tags
@@ -133,7 +133,7 @@ def on_stale_trial(study: optuna.Study, trial: FrozenTrial) -> None:
     uri = study.user_attrs.get("mlflow_tracking_uri")
     if run_id and uri:
         try:
-            client = MlflowClient(tracking_uri=uri)
+            client = tracking_client(uri)
             for r in [client.get_run(run_id), *child_runs(client, run_id, "RUNNING")]:
                 if r.info.status == "RUNNING":
                     set_tags(client, r.info.run_id, {"optuna_state": "FAIL", "stale": "true"})

@@ -40,7 +40,7 @@ from reports.labels import (
     suite_short_name,
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
-from reports.render import MISSING, Table, to_csv, to_html, to_latex, to_markdown
+from reports.render import MISSING, Table, html_document, to_csv, to_latex, to_markdown
 from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
@@ -151,7 +151,7 @@ def _write_table1(tables: Blocks, out_dir: Path) -> dict[str, Path]:
     return {
         "table1.md": _write(out_dir / "table1.md", _blocks_markdown(tables)),
         "table1.tex": _write(out_dir / "table1.tex", "\n".join(to_latex(t) for _, t in tables)),
-        "table1.html": _write(out_dir / "table1.html", "\n".join(to_html(t) for _, t in tables)),
+        "table1.html": _write(out_dir / "table1.html", html_document([t for _, t in tables])),
     }
 
 

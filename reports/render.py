@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 MISSING = "—"
@@ -171,18 +172,31 @@ row labels left, numbers right-aligned in tabular figures, the caption above, th
 
 
 def to_html(table: Table) -> str:
-    """A standalone UTF-8 HTML document (``<meta charset="utf-8">``: MLflow's artifact preview
-    and browsers would otherwise guess Latin-1 and show "Â±") holding one ``<table>`` with a
-    two-row header; best cells in ``<b>``; styled by the embedded `HTML_STYLE`."""
+    """A standalone UTF-8 HTML document holding one ``<table>`` (`html_document`)."""
+    return html_document([table])
+
+
+def html_document(tables: Sequence[Table]) -> str:
+    """One UTF-8 HTML document (``<meta charset="utf-8">``: MLflow's artifact preview and browsers would
+    otherwise guess Latin-1 and show "Â±") holding every table in order, styled by the embedded `HTML_STYLE`
+    once; the title is the first table's caption."""
+    head = (
+        f'<head><meta charset="utf-8"><title>{html.escape(tables[0].caption)}</title><style>{HTML_STYLE}</style></head>'
+    )
+    lines = ["<!DOCTYPE html>", '<html lang="en">', head, "<body>"]
+    for table in tables:
+        lines += _html_table(table)
+    lines += ["</body>", "</html>"]
+    return "\n".join(lines) + "\n"
+
+
+def _html_table(table: Table) -> list[str]:
+    """One ``<table>`` with a two-row header, best cells in ``<b>``, notes in its footer."""
     n_sub = len(table.subcolumns)
     esc = html.escape
     group_cells = "".join(f'<th colspan="{n_sub}">{esc(group)}</th>' for group in table.groups)
     sub_cells = "".join(f"<th>{esc(sub)}</th>" for _ in table.groups for sub in table.subcolumns)
     lines = [
-        "<!DOCTYPE html>",
-        '<html lang="en">',
-        f'<head><meta charset="utf-8"><title>{esc(table.caption)}</title><style>{HTML_STYLE}</style></head>',
-        "<body>",
         f'<table id="{esc(table.label)}">',
         f"<caption>{esc(table.caption)}</caption>",
         "<thead>",
@@ -202,8 +216,8 @@ def to_html(table: Table) -> str:
         notes = "<br>".join(esc(note) for note in table.notes)
         width = 1 + n_sub * len(table.groups)
         lines.append(f'<tfoot><tr><td colspan="{width}">{notes}</td></tr></tfoot>')
-    lines += ["</table>", "</body>", "</html>"]
-    return "\n".join(lines) + "\n"
+    lines.append("</table>")
+    return lines
 
 
 def to_csv(table: Table) -> str:

@@ -29,7 +29,7 @@ from reports.cli import main
 from reports.collect import load_curves, load_runs
 from reports.errors import ReportInputError
 from reports.pipeline import render_all
-from reports.render import HTML_STYLE, MISSING, to_html, to_latex, to_markdown
+from reports.render import HTML_STYLE, MISSING, html_document, to_html, to_latex, to_markdown
 from reports.stats import difference_of_means_ci, score_matrix, welch_interval
 from reports.tables import build_aggregate, build_table1
 
@@ -476,3 +476,11 @@ def test_cli_interval_chooses_the_ablation_intervals(store: str, tmp_path: Path)
         assert drawn in (out / "ablation.md").read_text(encoding="utf-8")
     with pytest.raises(SystemExit):
         main(["table", "--tracking-uri", store, "--interval", "bca"])
+
+
+def test_several_blocks_make_one_html_document_with_one_style_sheet(runs) -> None:
+    table = build_table1(runs)
+    one, page = to_html(table), html_document([table, table])
+    assert page.count("<html") == 1 and page.count("<style>") == 1 and page.count("<table ") == 2
+    body = one[one.index("<table ") : one.index("</table>")]
+    assert page.count(body) == 2  # each block's cells as a table alone renders them

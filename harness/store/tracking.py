@@ -301,8 +301,9 @@ def create_run(client: MlflowClient, experiment_id: str, name: str, tags: Mappin
 
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_TAGS = {EXPERIMENT_KIND_TAG: "custom_model_development"}
-"""Set on every experiment the harness creates: MLflow 3's UI then opens it in its model-training view (runs,
-charts), not the GenAI view it infers for experiments without the tag ("Send your first trace")."""
+"""Set on every experiment the harness creates: the kind MLflow 3 records for a training experiment. MLflow
+3.18's UI does not pick its view from it: the view is a per-browser switch ("GenAI" / "Model training" in the
+sidebar, or ``?workflowType=machine_learning`` in the URL, as README.md's link has)."""
 STORE_LOCK_TIMEOUT_S = 120.0
 """Longest wait for another process creating the same new SQLite store (its migrations take ~2 s)."""
 END_REASON_TAG = "harness.end_reason"

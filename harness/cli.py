@@ -213,7 +213,8 @@ def _parser() -> argparse.ArgumentParser:
         "envs",
         help="list the envs by suite; --inference: how much of each task the first observation reveals",
         description="List the envs by suite. With --inference, measure on each ML1 and MuJoCo env how much of"
-        " its task parameter the first observation reveals (harness.suites.inference, docs/environments.md).",
+        " its task parameter the first observation reveals and, on the hidden-goal ML1 tasks, the one-point share"
+        " (what one fixed end point scores without inference; harness.suites.inference, docs/environments.md).",
         epilog="examples:\n  harness envs\n  harness envs --inference",
         formatter_class=_Formatter,
     )

@@ -8,6 +8,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -75,3 +76,29 @@ def test_on_policy_bench_times_a_learn_call_of_every_seed(method: str):
     assert (name, trials, epochs) == (method, cfg.schedule.num_tasks, cfg.schedule.num_epochs)
     assert length == cfg.schedule.episodes_per_trial * cfg.horizon
     assert timer.steps == 1 and timer.wall > 0
+
+
+def _goal_paths():
+    spec = importlib.util.spec_from_file_location("goal_paths", Path(__file__).parents[1] / "bench" / "goal_paths.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("goal_paths", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_goal_paths_table_against_hand_computed_distances():
+    gp = _goal_paths()
+    origin, far = np.zeros(3), np.array([0.3, 0.0, 0.0])
+    # task 0's path passes through both goals; task 1's stays at the origin (goal 0) and never nears goal 1
+    scored = [
+        gp.Episode(task=0, number=3, goal=origin, points=[np.array([0.1, 0, 0]), np.array([0.28, 0, 0])]),
+        gp.Episode(task=1, number=3, goal=far, points=[np.array([0.0, 0.04, 0]), np.array([0.0, 0.0, 0.0])]),
+    ]
+    t = gp.path_table(scored, radius=0.05)
+    # closest: path 0 to goal 0 = 0.1, to goal 1 = 0.02; path 1 to goal 0 = 0, to goal 1 = 0.3
+    assert t["own"] == pytest.approx((0.1 + 0.3) / 2)
+    assert t["other"] == pytest.approx((0.02 + 0.0) / 2)
+    assert t["hit_own"] == 0.0
+    assert t["hit_other"] == 1.0
+    assert t["end_spread"] == pytest.approx(0.28)  # endpoints (0.28, 0, 0) and the origin
+    assert t["goal_spread"] == pytest.approx(0.3)

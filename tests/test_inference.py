@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from harness.cli import main
@@ -18,6 +19,7 @@ from harness.suites.inference import (
     inference_table,
     measure,
     measure_all,
+    one_point_share,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +38,8 @@ MEASURED = {
     "reach": ("hidden", (0.051, 0.027, 0.068), (0.093, 0.032, 0.068)),
     "push": ("hidden", (0.051, 0.027, 0.000), (0.093, 0.032, 0.000)),
 }
+ONE_POINT = {"reach": 7 / 30, "push": 18 / 30, "plate-slide": 22 / 30, "plate-slide-back": 23 / 30}
+"""Measured: the most of the 30 goals within the success radius of one goal (None on the revealed six)."""
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +58,20 @@ def test_ml1_goal_spreads_and_verdicts_are_the_measured_ones(env: str, rows: dic
     assert row.goal_minus_object_std_m == pytest.approx(offset_std, abs=TOLERANCE_M)
     assert max(row.goal_std_m) > 0.02  # the goal itself moves: the verdict is about the observation
     assert row.revealed == (env in GOAL_REVEALED_ENVS) == (max(row.goal_minus_object_std_m) < REVEALED_STD_M)
+
+
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize("env", ML1_TASKS)
+def test_one_point_share_is_measured_on_the_hidden_goal_tasks_only(env: str, rows: dict[str, InferenceRow]) -> None:
+    share = rows[env].one_point_share
+    assert share == (None if env in GOAL_REVEALED_ENVS else pytest.approx(ONE_POINT[env]))
+
+
+def test_one_point_share_counts_goals_within_the_radius_of_the_best_goal() -> None:
+    goals = np.array([[0.0, 0, 0], [0.04, 0, 0], [0.085, 0, 0], [0.5, 0, 0]])
+    # goal 1 has goals 0, 1, 2 within 0.05 (distances 0.04, 0, 0.045); goal 0 only 0 and 1
+    assert one_point_share(goals, 0.05) == pytest.approx(3 / 4)
+    assert one_point_share(goals, 0.03) == pytest.approx(1 / 4)
 
 
 def test_the_revealed_set_is_six_of_the_papers_eight_and_no_control() -> None:
@@ -89,7 +107,7 @@ def test_toys_are_not_measured() -> None:
 def test_docs_print_the_measured_table(rows: dict[str, InferenceRow]) -> None:
     table = inference_table([rows[e] for e in ML1_TASKS + MUJOCO_ENVS])
     assert table in (ROOT / "docs" / "environments.md").read_text()
-    assert "| door-lock | metaworld-ml1 | 30 | 0.060, 0.014, 0.000 | 0.000, 0.000, 0.001 | – | revealed |" in table
+    assert "| door-lock | metaworld-ml1 | 30 | 0.060, 0.014, 0.000 | 0.000, 0.000, 0.001 | – | revealed | – |" in table
 
 
 def test_envs_without_the_flag_lists_the_envs_by_suite(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,0 +1,175 @@
+"""Does a trained ML1 policy go to each task's goal, or along one path for all of them?
+
+Rebuilds each finished run's trained agent from its checkpoint (weights only, refused unless it holds the
+run's config), meta-tests it once on every test task with the run's own protocol, and records where the
+thing that must reach the goal went in each scored episode: the fingers' centre on ``reach`` (success:
+within 0.05 m of the goal), the object elsewhere (plate-slide: within 0.07 m; push: 0.05 m), radii from
+`harness.suites.inference.SUCCESS_RADIUS_M`. Prints per run
+
+- **success**: the scored episodes' success rate on this meta-test (the run's own streams differ, so it can
+  differ from the last logged evaluation by a few tasks);
+- **own / other goal**: the closest the path of task i came to goal i, and to the goals j ≠ i of the other
+  test tasks (mean over pairs). A policy that uses the task comes closer to its own goal than to the others;
+  one that ignores it is as close to every goal;
+- **hit other**: the share of pairs (i, j ≠ i) where the path of task i passes within the success radius of
+  goal j. Where this equals **success**, the successes are goals that happen to lie on a goal-independent
+  path, not inferred ones;
+- **end spread / goal spread**: the mean distance between the endpoints of two tasks' paths, against that
+  between their goals: 0 means one endpoint for every task. A goal spread near the success radius means
+  one well-placed path succeeds on many tasks whatever the policy infers.
+
+On the runs measured so far **hit own goal** equalled the env's own success rate on every run: the recorded
+positions are the ones Meta-World scores.
+
+    python bench/goal_paths.py results/small/reach/*/seed0.json --checkpoints /work/campaign/wt/checkpoints
+
+Costs one meta-test per run (test tasks × episodes per trial episodes; about a minute of one core on reach).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from harness.latents import read_agent_state, rebuild_agent  # noqa: E402
+from harness.reproduce import config_of  # noqa: E402
+from harness.suites import make_suite  # noqa: E402
+from harness.suites.inference import SUCCESS_RADIUS_M  # noqa: E402
+from harness.training.protocol import evaluate  # noqa: E402
+from harness.training.vec_env import VecMetaEnv, VecStep  # noqa: E402
+from metacard.core.seeding import numpy_stream, torch_stream  # noqa: E402
+
+TRACKED = {"reach": "tcp"}
+"""What must reach the goal: the fingers' centre on reach (``tcp_center``, which Meta-World scores, not the
+observed end-effector position a few cm above it), the first object (``obs[4:7]``) on the other tasks
+of `SUCCESS_RADIUS_M`, whose radius each is measured against."""
+OBJECT = slice(4, 7)
+
+
+def position(env: object, obs: np.ndarray, what: str) -> np.ndarray:
+    """Where the tracked thing of a Meta-World env is now (``obs``: the observation it just returned)."""
+    return np.asarray(env._env.tcp_center if what == "tcp" else obs[OBJECT], dtype=np.float64).copy()
+
+
+STREAMS = ("goal_paths", "goal_paths_act")
+
+
+@dataclass
+class Episode:
+    task: int
+    number: int
+    """0-based episode of its trial: the scored one is ``num_exploration_episodes``."""
+    goal: np.ndarray
+    points: list[np.ndarray] = field(default_factory=list)
+
+
+class RecordingVec(VecMetaEnv):
+    """`VecMetaEnv` that keeps, per episode, the tracked position at every step and the slot's goal."""
+
+    def __init__(self, envs: list, horizon: int, tracked: str) -> None:
+        super().__init__(envs, horizon)
+        self.tracked = tracked
+        self.episodes: list[Episode] = []
+        self._open: dict[int, Episode] = {}
+        self._task = [-1] * len(envs)
+        self._count = [0] * len(envs)
+
+    def set_tasks(self, tasks: list) -> None:
+        super().set_tasks(tasks)
+        for slot, task in enumerate(tasks):
+            self._task[slot], self._count[slot] = task.index, 0
+
+    def reset(self, slot: int, seed: int) -> np.ndarray:
+        obs = super().reset(slot, seed)
+        goal = np.asarray(self.envs[slot]._env._target_pos, dtype=np.float64).copy()
+        start = position(self.envs[slot], obs, self.tracked)
+        self._open[slot] = Episode(self._task[slot], self._count[slot], goal, [start])
+        self._count[slot] += 1
+        self.episodes.append(self._open[slot])
+        return obs
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> VecStep:
+        out = super().step(actions, active)
+        for slot in np.flatnonzero(active):
+            self._open[slot].points.append(position(self.envs[slot], out.next_obs[slot], self.tracked))
+        return out
+
+
+def scored_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], float, float]:
+    """The scored episodes of one meta-test of the run's trained agent, its success rate, and the radius."""
+    cfg = config_of(record)
+    found = sorted(checkpoints.glob(f"*/{cfg.config_hash}/checkpoint.pt"))
+    if not found:
+        raise SystemExit(f"error: no checkpoint of config {cfg.config_hash} under {checkpoints}")
+    torch.set_num_threads(1)
+    state = read_agent_state(cfg, found[0])
+    tracked, radius = TRACKED.get(cfg.env, "object"), SUCCESS_RADIUS_M[cfg.env]
+    suite = make_suite(cfg.env, cfg.seed, cfg.suite)
+    tasks = suite.test_tasks
+    vec = RecordingVec([suite.make_env() for _ in tasks], cfg.horizon, tracked)
+    try:
+        agent = rebuild_agent(cfg, vec.obs_dim, vec.act_dim, state)
+        protocol = replace(cfg.protocol, num_trials=1)
+        result = evaluate(
+            agent, vec, tasks, protocol, numpy_stream(cfg.seed, STREAMS[0]), torch_stream(cfg.seed, STREAMS[1])
+        )
+    finally:
+        vec.close()
+    scored = [ep for ep in vec.episodes if ep.number == protocol.num_exploration_episodes]
+    return scored, float(result.success_rate), radius
+
+
+def path_table(scored: list[Episode], radius: float) -> dict[str, float]:
+    """The columns of the printed table from the scored episodes (one per test task)."""
+    paths = [np.asarray(ep.points) for ep in scored]
+    goals = np.asarray([ep.goal for ep in scored])
+    # closest[i, j]: the closest path i came to goal j
+    closest = np.asarray([[np.linalg.norm(p - g, axis=1).min() for g in goals] for p in paths])
+    off = ~np.eye(len(goals), dtype=bool)
+    ends = np.asarray([p[-1] for p in paths])
+
+    def spread(points: np.ndarray) -> float:  # mean distance between two different tasks' points
+        return float(np.linalg.norm(points[:, None] - points[None], axis=-1)[off].mean())
+
+    return {
+        "own": float(np.diag(closest).mean()),
+        "other": float(closest[off].mean()),
+        "hit_own": float((np.diag(closest) <= radius).mean()),
+        "hit_other": float((closest[off] <= radius).mean()),
+        "end_spread": spread(ends),
+        "goal_spread": spread(goals),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("files", nargs="+", type=Path, help="results files of finished ML1 runs")
+    parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="the runs' checkpoint root")
+    args = parser.parse_args()
+    print("| run | success | hit own goal | hit other goal | own goal, m | other goal, m | end spread, m", end="")
+    print(" | goal spread, m |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for path in args.files:
+        record = json.loads(path.read_text(encoding="utf-8"))
+        if record["env"] not in SUCCESS_RADIUS_M:
+            raise SystemExit(f"error: {path}: env {record['env']} is not one of {', '.join(SUCCESS_RADIUS_M)}")
+        scored, success, radius = scored_paths(record, args.checkpoints)
+        t = path_table(scored, radius)
+        print(
+            f"| {record['method']} {record['env']} s{record['seed']} | {success:.2f} | {t['hit_own']:.2f} |"
+            f" {t['hit_other']:.2f} | {t['own']:.3f} | {t['other']:.3f} | {t['end_spread']:.3f} |"
+            f" {t['goal_spread']:.3f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()

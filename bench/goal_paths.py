@@ -8,6 +8,8 @@ within 0.05 m of the goal), the object elsewhere (plate-slide: within 0.07 m; pu
 
 - **success**: the scored episodes' success rate on this meta-test (the run's own streams differ, so it can
   differ from the last logged evaluation by a few tasks);
+- **first episode**: the success of each trial's first episode, played on the prior belief (no context
+  yet); where it equals **success**, the exploration episodes added nothing;
 - **own / other goal**: the closest the path of task i came to goal i, and to the goals j ≠ i of the other
   test tasks (mean over pairs). A policy that uses the task comes closer to its own goal than to the others;
   one that ignores it is as close to every goal;
@@ -103,8 +105,9 @@ class RecordingVec(VecMetaEnv):
         return out
 
 
-def scored_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], float, float]:
-    """The scored episodes of one meta-test of the run's trained agent, its success rate, and the radius."""
+def meta_test_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], list[Episode], float, float]:
+    """One meta-test of the run's trained agent: its first (prior-belief) and its scored episodes, one per
+    test task, the scored episodes' success rate, and the success radius."""
     cfg = config_of(record)
     found = sorted(checkpoints.glob(f"*/{cfg.config_hash}/checkpoint.pt"))
     if not found:
@@ -123,8 +126,9 @@ def scored_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], float,
         )
     finally:
         vec.close()
+    first = [ep for ep in vec.episodes if ep.number == 0]
     scored = [ep for ep in vec.episodes if ep.number == protocol.num_exploration_episodes]
-    return scored, float(result.success_rate), radius
+    return first, scored, float(result.success_rate), radius
 
 
 def path_table(scored: list[Episode], radius: float) -> dict[str, float]:
@@ -154,18 +158,19 @@ def main() -> None:
     parser.add_argument("files", nargs="+", type=Path, help="results files of finished ML1 runs")
     parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="the runs' checkpoint root")
     args = parser.parse_args()
-    print("| run | success | hit own goal | hit other goal | own goal, m | other goal, m | end spread, m", end="")
-    print(" | goal spread, m |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| run | success | first episode | hit own goal | hit other goal | own goal, m | other goal, m", end="")
+    print(" | end spread, m | goal spread, m |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in args.files:
         record = json.loads(path.read_text(encoding="utf-8"))
         if record["env"] not in SUCCESS_RADIUS_M:
             raise SystemExit(f"error: {path}: env {record['env']} is not one of {', '.join(SUCCESS_RADIUS_M)}")
-        scored, success, radius = scored_paths(record, args.checkpoints)
+        first, scored, success, radius = meta_test_paths(record, args.checkpoints)
         t = path_table(scored, radius)
+        prior = path_table(first, radius)["hit_own"]
         print(
-            f"| {record['method']} {record['env']} s{record['seed']} | {success:.2f} | {t['hit_own']:.2f} |"
-            f" {t['hit_other']:.2f} | {t['own']:.3f} | {t['other']:.3f} | {t['end_spread']:.3f} |"
+            f"| {record['method']} {record['env']} s{record['seed']} | {success:.2f} | {prior:.2f} |"
+            f" {t['hit_own']:.2f} | {t['hit_other']:.2f} | {t['own']:.3f} | {t['other']:.3f} | {t['end_spread']:.3f} |"
             f" {t['goal_spread']:.3f} |",
             flush=True,
         )

@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     table.add_argument("--envs", nargs="+", metavar="E", help="only these env tags, in this column order")
     table.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     table.add_argument("--bootstrap-seed", type=int, default=0)
+    table.add_argument("--final-window", type=int, default=1, metavar="K",
+                       help="each run's final score is the mean of its last K evaluations (default 1: the last, "
+                            "the paper's final score); every table and its caption use it")  # fmt: skip
     table.add_argument("--interval", choices=INTERVALS, default=DEFAULT_INTERVAL,
                        help="ablation.md's intervals of variant − default: Student/Welch t (default: calibrated at "
                             "2-5 seeds) or percentile bootstrap (bench/interval_coverage.py)")  # fmt: skip
@@ -130,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             written = render_all(
                 source, args.out, args.experiments, args.budget, args.methods, args.envs,
                 args.include_unfinished, reps=args.reps, seed=args.bootstrap_seed, kinds=args.kinds or ["run"],
-                interval=args.interval,
+                interval=args.interval, final_window=args.final_window,
             )  # fmt: skip
         else:
             written = render_tsne(

@@ -210,6 +210,24 @@ def load_curves(
     return pd.concat(parts, ignore_index=True)[list(CURVE_COLUMNS)]
 
 
+def final_over_last(runs: pd.DataFrame, curves: pd.DataFrame, k: int) -> pd.DataFrame:
+    """``runs`` with each ``EVAL_METRICS`` value replaced by the mean of that run's last ``k`` logged values
+    (by env step) in ``curves`` (``CURVE_COLUMNS`` of the same runs): a final score less at the mercy of one
+    evaluation's draw of exploration episodes. A run with fewer evaluations averages all it has; a metric
+    it never logged stays NaN. ``k=1`` is the last value, as the runs frame already holds."""
+    if k < 1:
+        raise ReportInputError(f"the final window must be at least 1 evaluation, not {k}")
+    out = runs.copy()
+    if k == 1 or curves.empty:
+        return out
+    last = curves.sort_values("step").groupby(["run_id", "split", "metric"])["value"].apply(lambda v: v.tail(k).mean())
+    for key in EVAL_METRICS:
+        _, split, metric = key.split("/")
+        means = {run_id: value for (run_id, s, m), value in last.items() if (s, m) == (split, metric)}
+        out[key] = [means.get(run_id, float("nan")) for run_id in out["run_id"]]
+    return out
+
+
 def filter_runs(
     frame: pd.DataFrame,
     budget: str | None = None,

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from reports.ablation import ablation_envs, build_ablation
-from reports.collect import filter_runs, resolve_duplicates
+from reports.collect import filter_runs, final_over_last, resolve_duplicates
 from reports.errors import ReportInputError
 from reports.labels import (
     DEFAULT_INTERVAL,
@@ -131,12 +131,14 @@ Blocks = list[tuple[str, Table]]
 """One table per block of `table_blocks`, with the block's title."""
 
 
-def _table1_tables(runs: pd.DataFrame, envs: Sequence[str] | None, method_order: Sequence[str]) -> Blocks:
+def _table1_tables(
+    runs: pd.DataFrame, envs: Sequence[str] | None, method_order: Sequence[str], final_window: int = 1
+) -> Blocks:
     """Table 1 of every block: the first labelled ``tab:table1``, the others ``tab:table1-<title>``."""
     tables = []
     for n, (title, block) in enumerate(table_blocks(runs, envs)):
         label = "tab:table1" if n == 0 else f"tab:table1-{title.lower().replace(' ', '-')}"
-        tables.append((title, build_table1(runs, block, method_order, label=label)))
+        tables.append((title, build_table1(runs, block, method_order, label=label, final_window=final_window)))
     return tables
 
 
@@ -161,10 +163,13 @@ def _write_table1_csv(tables: Blocks, out_dir: Path) -> dict[str, Path]:
 
 
 def _write_adaptation(
-    runs: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str]
+    runs: pd.DataFrame, out_dir: Path, envs: Sequence[str] | None, method_order: Sequence[str], final_window: int = 1
 ) -> dict[str, Path]:
     """``adaptation.md``: every method's adaptation gain, in Table 1's blocks."""
-    gains = [(title, build_adaptation_gain(runs, block, method_order)) for title, block in table_blocks(runs, envs)]
+    gains = [
+        (title, build_adaptation_gain(runs, block, method_order, final_window=final_window))
+        for title, block in table_blocks(runs, envs)
+    ]
     return {"adaptation.md": _write(out_dir / "adaptation.md", _blocks_markdown(gains))}
 
 
@@ -196,6 +201,7 @@ def render_all(
     kinds: Sequence[str] | None = ("run",),
     notify: Notify | None = print_note,
     interval: Interval = DEFAULT_INTERVAL,
+    final_window: int = 1,
 ) -> dict[str, Path]:
     """Write every table and figure the selected runs support into ``out_dir``:
     ``table1.{md,tex,html}``; ``aggregate.md`` (one section per success-scored suite, one per
@@ -208,20 +214,22 @@ def render_all(
 
     ``envs`` also fixes the column order. ``reps``/``seed``: bootstrap resamples and seed.
     ``kinds``: run kinds read (default ``run``; None: all). ``notify`` receives one line per
-    resolved duplicate (None: silent). Returns file name -> path. Raises
-    ``ReportInputError`` on bad input.
+    resolved duplicate (None: silent). ``final_window``: each run's final score is the mean of its last
+    ``final_window`` evaluations (`reports.collect.final_over_last`; default 1, the last one, the paper's)
+    in every table. Returns file name -> path. Raises ``ReportInputError`` on bad input.
     """
     source = as_source(source, experiment_names, include_unfinished, kinds)
     runs = _selected_runs(source, include_unfinished, budget, methods, envs, kinds, notify)
     require_unique_cells(runs)
+    curves = source.curves(runs)
+    runs = final_over_last(runs, curves, final_window)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tables = _table1_tables(runs, envs, method_order)
+    tables = _table1_tables(runs, envs, method_order, final_window)
     written = _write_table1(tables, out_dir)
     written.update(_write_table1_csv(tables, out_dir))
-    written.update(_write_adaptation(runs, out_dir, envs, method_order))
+    written.update(_write_adaptation(runs, out_dir, envs, method_order, final_window))
     written.update(_write_if_any(out_dir, "aggregate.md", aggregate_markdown(runs, envs, method_order, reps, seed)))
     written.update(_write_if_any(out_dir, "ablation.md", ablation_markdown(runs, envs, reps, seed, interval)))
-    curves = source.curves(runs)
     suites = ordered(runs["suite"], tuple(SUITE_SHORT_NAMES))
     curve_files, captions = _write_curves(curves, out_dir, envs, method_order, suites)
     ablation_files, ablation_captions = _write_ablation_figure(curves, out_dir, envs)

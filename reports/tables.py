@@ -139,7 +139,14 @@ def cell_text(mean: float, se: float, n_seeds: int, decimals: int) -> str:
     return f"{mean:.{decimals}f} ± {se:.{decimals}f}"
 
 
-def _table1_caption(specs: dict[str, ScoreSpec], summary: pd.DataFrame, decimals: int) -> tuple[str, tuple[str, ...]]:
+def final_words(final_window: int) -> str:
+    """What a run's final score is, for captions: its last evaluation, or its last ``final_window`` averaged."""
+    return "" if final_window == 1 else f" (each run's mean over its last {final_window} evaluations)"
+
+
+def _table1_caption(
+    specs: dict[str, ScoreSpec], summary: pd.DataFrame, decimals: int, final_window: int = 1
+) -> tuple[str, tuple[str, ...]]:
     """Caption naming the scores, and a note on seed counts where a cell has an unusual one."""
     return_envs = [env_label(env) for env, spec in specs.items() if spec == AVERAGE_RETURN]
     if len(return_envs) == len(specs):
@@ -149,7 +156,7 @@ def _table1_caption(specs: dict[str, ScoreSpec], summary: pd.DataFrame, decimals
         scores = SUCCESS_PERCENT.unit + on_returns
     single = " (n=1: one seed, no standard error)" if (summary["n_seeds"] == 1).any() else ""
     caption = (
-        f"Final meta-test {scores}: mean ± standard error over seeds{single}; "
+        f"Final meta-test {scores}{final_words(final_window)}: mean ± standard error over seeds{single}; "
         f"{tie_rule(decimals)}; {MISSING}: no finished run."
     )
     if summary.empty:
@@ -217,12 +224,15 @@ def build_table1(
     method_order: Sequence[str] = PAPER_METHOD_ORDER,
     decimals: int = 2,
     label: str = "tab:table1",
+    final_window: int = 1,
 ) -> Table:
     """Table 1: rows = (method, variant) in ``method_order`` (unknown methods appended,
     variants after their method's default), then the reference rows ``sac`` and ``oracle`` and, where both
     ran, their difference (the inference gap, Welch 95 % interval); a Train and a Test column per env
     (paper order unless ``envs`` is given), cells ``"mean ± SE"`` with ``decimals`` decimals. Bold marks the
-    best meta-RL method; a column of a task whose goal the observation reveals carries `REVEALED_MARK`."""
+    best meta-RL method; a column of a task whose goal the observation reveals carries `REVEALED_MARK`.
+    ``final_window``: how many last evaluations each run's final score in ``frame`` averages
+    (`reports.collect.final_over_last`), named in the caption."""
     envs = _select_envs(frame, envs)
     frame = frame[frame["env"].isin(envs)]
     specs = env_scores(frame, envs)
@@ -245,7 +255,7 @@ def build_table1(
     ]
     gap = _gap_row(frame, envs, specs, decimals)
     rows += [gap] if gap is not None else []
-    caption, notes = _table1_caption(specs, summary.reset_index(), decimals)
+    caption, notes = _table1_caption(specs, summary.reset_index(), decimals, final_window)
     if gap is not None:
         notes += (
             "Inference gap: the oracle's mean minus the memoryless SAC's, with Welch's 95 % t interval where both"
@@ -273,10 +283,12 @@ def build_adaptation_gain(
     envs: Sequence[str] | None = None,
     method_order: Sequence[str] = PAPER_METHOD_ORDER,
     decimals: int = 2,
+    final_window: int = 1,
 ) -> Table:
     """Every method's adaptation gain per env and split: the scored episode's return minus the first
     episode's (acting on the prior belief, before any context), mean ± SE over seeds. Positive: the
-    method used what it collected. A memoryless method's gain is the episodes' noise."""
+    method used what it collected. A memoryless method's gain is the episodes' noise. ``final_window``:
+    as `build_table1`'s."""
     envs = _select_envs(frame, envs)
     frame = frame[frame["env"].isin(envs)]
     row_keys = _row_order(frame, method_order)
@@ -296,8 +308,8 @@ def build_adaptation_gain(
         rows.append(Row(method_label(method, variant), tuple(cells)))
     return Table(
         caption="Adaptation gain: return of the scored meta-test episode minus the return of the first episode"
-        f" (prior belief, no context yet), mean ± standard error over seeds (n=1: one seed); {MISSING}: no run"
-        " or no first-episode return.",
+        f" (prior belief, no context yet){final_words(final_window)}, mean ± standard error over seeds"
+        f" (n=1: one seed); {MISSING}: no run or no first-episode return.",
         label="tab:adaptation",
         row_header="Method",
         groups=tuple(_group_label(env) for env in envs),

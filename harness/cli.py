@@ -147,6 +147,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action=_Version, help="print the package version and git commit, then exit")
     sub = p.add_subparsers(dest="command", required=True, metavar="{run,tune,study,list,envs,reproduce}")
+    _add_run_parser(sub, texts)
+    _add_tune_parser(sub, texts)
+    _add_study_parser(sub, texts)
+    _add_reproduce_parser(sub)
+    _add_list_parsers(sub)
+    return p
+
+
+def _add_run_parser(sub: Any, texts: dict[str, str]) -> None:
+    """``run``: one method on one env (or a seed batch), resumable; ``--print-config``/``--dry-run`` build nothing."""
     r = sub.add_parser(
         "run",
         help="train and meta-test one method on one env",
@@ -199,9 +209,10 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print the --print-config document, then the schedule's total env and gradient steps; train nothing",
     )
-    _add_tune_parser(sub, texts)
-    _add_study_parser(sub, texts)
-    _add_reproduce_parser(sub)
+
+
+def _add_list_parsers(sub: Any) -> None:
+    """``list`` and ``envs``: what the harness has, printed; nothing is trained."""
     sub.add_parser(
         "list",
         help="list methods (with their variants), envs and budgets",
@@ -223,7 +234,6 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print the measured table (30 train tasks per env at seed 0; about a minute) instead of the names",
     )
-    return p
 
 
 def _add_device(p: argparse.ArgumentParser, what: str) -> None:

@@ -25,6 +25,9 @@ from reports.results import (
     HOST_TAGS,
     IMPORT_TAG_PREFIX,
     TAG_FIELDS,
+    TSNE_ARTIFACT,
+    TSNE_FIELD,
+    TSNE_TRIAL_TAGS,
     VERSION_TAG_PREFIX,
     ResultsError,
     build_record,
@@ -32,6 +35,7 @@ from reports.results import (
     latents_arrays,
     read_record,
     record_path,
+    tsne_arrays,
 )
 
 MAX_METRICS, MAX_PARAMS, MAX_PARAM_LENGTH = 1000, 100, 6000
@@ -71,6 +75,7 @@ def record_from_run(client: MlflowClient, run: Run, experiment: str) -> dict[str
         if config is None:
             raise ResultsError(f"run {run.info.run_id} has no config.json artifact: not a harness run")
         latents = _artifact_npz(client, run.info.run_id, "latents.npz", Path(tmp) / "latents")
+        latents_tsne = _artifact_npz(client, run.info.run_id, TSNE_ARTIFACT, Path(tmp) / "tsne")
     histories = {key: _history(client, run.info.run_id, key) for key in run.data.metrics}
     source = {
         "run_id": run.info.run_id,
@@ -78,7 +83,7 @@ def record_from_run(client: MlflowClient, run: Run, experiment: str) -> dict[str
         "start_time": run.info.start_time,
         "end_time": run.info.end_time,
     }
-    return build_record(run.data.tags, config, histories, source, latents)
+    return build_record(run.data.tags, config, histories, source, latents, latents_tsne)
 
 
 def _benchmark_runs(
@@ -168,6 +173,8 @@ def _flatten(config: dict[str, Any], prefix: str = "") -> dict[str, str]:
 def _tags(record: dict[str, Any], path: str) -> dict[str, str]:
     tags = {name: str(record[name]) for name in TAG_FIELDS if record.get(name) is not None}
     tags["seed"] = str(record["seed"])
+    if record.get(TSNE_FIELD) is not None:
+        tags.update({tag: str(record[TSNE_FIELD][key]) for tag, key in zip(TSNE_TRIAL_TAGS, ("trials", "tasks"))})
     tags.update({tag: str(record["host"][name]) for name, tag in HOST_TAGS.items() if record["host"].get(name)})
     tags.update({f"{VERSION_TAG_PREFIX}{k}": str(v) for k, v in record["versions"].items()})
     tags[SOURCE_TAG] = "results"
@@ -213,6 +220,11 @@ def _import_one(client: MlflowClient, experiment_id: str, record: dict[str, Any]
         with tempfile.TemporaryDirectory() as tmp:
             npz = Path(tmp) / "latents.npz"
             np.savez(npz, **latents_arrays(record["latents"]))
+            client.log_artifact(run_id, str(npz))
+    if record.get(TSNE_FIELD) is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            npz = Path(tmp) / TSNE_ARTIFACT
+            np.savez(npz, **tsne_arrays(record[TSNE_FIELD]))
             client.log_artifact(run_id, str(npz))
     client.set_terminated(run_id, "FINISHED", end_time=int(record["source"]["end_time"]))
     return run_id

@@ -41,6 +41,7 @@ from reports.labels import (
 )
 from reports.plots import CONFIDENCE, plot_ablation, plot_learning_curves
 from reports.render import MISSING, Table, html_document, to_csv, to_latex, to_markdown
+from reports.results import TSNE_ARTIFACT
 from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
@@ -66,6 +67,8 @@ def _ablation_variants(curves: pd.DataFrame, method: str, pair: Sequence[str]) -
 
 
 Notify = Callable[[str], None]
+TSNE_SOURCES = (TSNE_ARTIFACT, "latents.npz")
+"""Where `render_tsne` reads a run's latents: the t-SNE study's embedding first, else the last evaluation's."""
 
 
 def print_note(note: str) -> None:
@@ -336,8 +339,10 @@ def render_tsne(
     kinds: Sequence[str] | None = ("run",),
     notify: Notify | None = print_note,
 ) -> dict[str, Path]:
-    """Fig. 6: t-SNE of each method's ``latents.npz`` on ``env``, one panel per method,
-    written to ``tsne_<env>.png`` with the separation scores in ``tsne_<env>.md``.
+    """Fig. 6: t-SNE of each method's latents on ``env``, one panel per method, written to ``tsne_<env>.png``
+    with the separation scores in ``tsne_<env>.md``: per run its ``latents_tsne.npz`` (the t-SNE study's
+    embedding, several trials per task, or a results record's ``latents_tsne``) where it has one, else its
+    ``latents.npz`` (the last evaluation's, one latent per task and trial).
 
     Per method, the run of seed ``seed`` (default: its smallest seed) is used; ``split`` is
     "train", "test" or "all" (colours then distinguish train and test tasks). Methods whose
@@ -357,7 +362,7 @@ def render_tsne(
             continue
         run = chosen.iloc[0]
         chosen_runs.append((f"{method_label(method, variant)} (seed {run['seed']})", run["run_id"]))
-    files, _ = render_tsne_runs(source, out_dir, env, chosen_runs, "latents.npz", split, random_state, skipped)
+    files, _ = render_tsne_runs(source, out_dir, env, chosen_runs, TSNE_SOURCES, split, random_state, skipped)
     return files
 
 
@@ -402,20 +407,25 @@ def render_tsne_runs(
     out_dir: Path,
     env: str,
     runs: Sequence[tuple[str, str]],
-    artifact: str = "latents.npz",
+    artifact: str | Sequence[str] = "latents.npz",
     split: str = "test",
     random_state: int = 0,
     skipped: Sequence[str] = (),
 ) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
-    """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``):
+    """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``; several
+    names: the first one each run has):
     writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md``, sets the figure's entry of ``captions.md``
     (`_set_caption`) and returns the files and the separation scores by title. A panel whose latents hold
     ``z_untrained`` shows the untrained encoder's scores beside its own."""
     panels, lines, scores, skipped, with_refs = [], [], {}, list(skipped), []
     source = as_source(source)
+    names = (artifact,) if isinstance(artifact, str) else tuple(artifact)
+    artifact = " or ".join(names)
     with TemporaryDirectory() as tmp:
         for title, run_id in runs:
-            path = source.artifact(run_id, artifact, Path(tmp) / run_id.replace("/", "_").replace(":", "_"))
+            dst = Path(tmp) / run_id.replace("/", "_").replace(":", "_")
+            found = (source.artifact(run_id, name, dst / Path(name).stem) for name in names)
+            path = next((p for p in found if p is not None), None)
             if path is None:
                 label = title.rsplit(" (seed", 1)[0]
                 skipped.append(f"{label}: run {run_id} has no {artifact}")

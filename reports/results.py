@@ -57,6 +57,13 @@ TIME_KEYS = ("time/iteration_s", "time/iteration_cpu_s")
 IMPORT_TAG_PREFIX = "results."
 """Tags an imported run carries so that exporting it again writes the same file (`record_from_run`)."""
 LATENT_DECIMALS = 6
+TSNE_ARTIFACT = "latents_tsne.npz"
+"""The t-SNE study's re-embedding of a run (written by `harness.studies.study`), exported into `TSNE_FIELD`."""
+TSNE_FIELD = "latents_tsne"
+"""Optional record field: the t-SNE study's re-embedding of the run (``latents_tsne.npz``), present only once
+the run was embedded (`tsne_field`); records without it read as before."""
+TSNE_TRIAL_TAGS = ("tsne.trials", "tsne.tasks")
+"""The run tags that name an embedding's trials per task and test tasks (`harness.studies.study`)."""
 
 
 class ResultsError(ReportInputError):
@@ -140,6 +147,41 @@ def latents_field(npz: Mapping[str, np.ndarray] | None) -> dict[str, Any] | None
     }
 
 
+def _rounded(rows: np.ndarray) -> list[list[float]]:
+    rows = np.asarray(rows, dtype=np.float64)
+    return [[round(float(v), LATENT_DECIMALS) for v in row] for row in rows.reshape(len(rows), -1)]
+
+
+def tsne_field(npz: Mapping[str, np.ndarray] | None, tags: Mapping[str, str]) -> dict[str, Any] | None:
+    """The compact form of a ``latents_tsne.npz``: ``trials`` and ``tasks`` (its run's tags), ``split``,
+    ``task_index``, ``z`` and the untrained encoder's ``z_untrained`` (6 decimals). The raw context
+    features of the npz are left out: [K, 2·O + A + 1] numbers would be most of the dataset's bytes."""
+    if npz is None:
+        return None
+    field: dict[str, Any] = {
+        "trials": int(tags[TSNE_TRIAL_TAGS[0]]),
+        "tasks": int(tags[TSNE_TRIAL_TAGS[1]]),
+        "split": [str(s) for s in np.asarray(npz["split"])],
+        "task_index": [int(i) for i in np.asarray(npz["task_index"])],
+        "z": _rounded(npz["z"]),
+    }
+    if "z_untrained" in npz:
+        field["z_untrained"] = _rounded(npz["z_untrained"])
+    return field
+
+
+def tsne_arrays(field: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The arrays of a ``latents_tsne.npz`` from a record's `TSNE_FIELD` (no context features)."""
+    arrays = {
+        "z": np.asarray(field["z"], dtype=np.float64),
+        "task_index": np.asarray(field["task_index"], dtype=np.int64),
+        "split": np.asarray(field["split"]),
+    }
+    if "z_untrained" in field:
+        arrays["z_untrained"] = np.asarray(field["z_untrained"], dtype=np.float64)
+    return arrays
+
+
 def latents_arrays(field: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """The arrays of ``latents.npz`` (`harness.run`) from a record's ``latents``."""
     return {
@@ -156,8 +198,10 @@ def build_record(
     histories: Mapping[str, Sequence[tuple[int, float]]],
     source: Mapping[str, Any],
     latents: Mapping[str, np.ndarray] | None,
+    latents_tsne: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """One record from what a store holds of a run: its tags, ``config.json``, metric histories and ``latents.npz``.
+    """One record from what a store holds of a run: its tags, ``config.json``, metric histories and ``latents.npz``
+    (and `TSNE_FIELD` where the run holds a ``latents_tsne.npz``).
 
     ``source``: ``run_id``, ``experiment``, ``start_time``, ``end_time`` (ms). An imported run's
     ``results.*`` tags (`IMPORT_TAG_PREFIX`) win over the store's own, so a round trip writes the same file.
@@ -190,6 +234,8 @@ def build_record(
     record["config"] = dict(config)
     record["evaluations"] = evaluations(histories, config)
     record["latents"] = latents_field(latents)
+    if latents_tsne is not None:
+        record[TSNE_FIELD] = tsne_field(latents_tsne, tags)
     return record
 
 

@@ -25,7 +25,7 @@ from reports.collect import (
     load_curves,
     load_runs,
 )
-from reports.results import final_value, latents_arrays, load_records
+from reports.results import TSNE_ARTIFACT, TSNE_FIELD, final_value, latents_arrays, load_records, tsne_arrays
 
 RESULTS_EXPERIMENT = "results"
 """The ``experiment`` column of dataset runs."""
@@ -124,12 +124,16 @@ class ResultsSource:
         return pd.concat(parts, ignore_index=True)[list(CURVE_COLUMNS)]
 
     def artifact(self, run_id: str, name: str, dst_dir: Path) -> Path | None:
+        """``latents.npz`` from a record's ``latents``, ``latents_tsne.npz`` from its `TSNE_FIELD`."""
         record = self.records().get(run_id)
-        if name != "latents.npz" or record is None or record.get("latents") is None:
+        field, to_arrays = {"latents.npz": ("latents", latents_arrays), TSNE_ARTIFACT: (TSNE_FIELD, tsne_arrays)}.get(
+            name, (None, None)
+        )
+        if record is None or field is None or record.get(field) is None:
             return None
         dst_dir.mkdir(parents=True, exist_ok=True)
         path = dst_dir / name
-        np.savez(path, **latents_arrays(record["latents"]))
+        np.savez(path, **to_arrays(record[field]))
         return path
 
 

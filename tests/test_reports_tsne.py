@@ -148,8 +148,9 @@ def test_render_tsne_reads_latents_artifacts(mlflow_uri: str, tmp_path: Path) ->
     assert metacard.split(" | ")[1:3] == ["24", "4"]  # test latents, tasks
     assert metacard.split(" | ")[5] == "0.250 |"  # probe chance: 6 latents of each of 4 tasks
     assert float(metacard.split(" | ")[3]) > float(pearl.split(" | ")[3])  # tighter clusters separate better
-    assert any(line.startswith("- skipped SFC: run ") and "no latents.npz" in line for line in lines)
-    with pytest.raises(ReportInputError, match="no latents.npz to draw"):
+    skipped = "no latents_tsne.npz or latents.npz"
+    assert any(line.startswith("- skipped SFC: run ") and skipped in line for line in lines)
+    with pytest.raises(ReportInputError, match="no latents_tsne.npz or latents.npz to draw"):
         render_tsne(uri, tmp_path / "out", "faucet-close", ["tsne"], methods=["sfc"])
 
 

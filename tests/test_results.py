@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mlflow import MlflowClient
 
@@ -200,3 +201,42 @@ def test_reproduce_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
             [sys.executable, "-m", "harness.cli", *args], capture_output=True, text=True, cwd=ROOT, check=False
         )
         assert done.returncode == 2 and done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
+
+
+PEARL_POINT_ROBOT = FIXTURES / "smoke" / "point-robot" / "pearl" / "seed0.json"
+
+
+def test_a_tsne_embedding_travels_through_the_dataset_and_draws_fig6(tmp_path: Path, mlflow_uri: str) -> None:
+    (run_id,) = import_records(load_records([PEARL_POINT_ROBOT]), mlflow_uri, "mine")
+    rng = np.random.default_rng(0)
+    task_index = np.repeat(np.arange(3), 2)  # 3 test tasks × 2 trials, task-major
+    z = task_index[:, None] + 0.01 * rng.standard_normal((6, 5))  # well separated by task
+    npz = tmp_path / "latents_tsne.npz"
+    np.savez(npz, z=z, task_index=task_index, split=np.full(6, "test"), context_features=rng.random((6, 9)),
+             z_untrained=rng.standard_normal((6, 5)))  # fmt: skip
+    client = MlflowClient(mlflow_uri)
+    client.log_artifact(run_id, str(npz))
+    client.set_tag(run_id, "tsne.trials", "2")
+    client.set_tag(run_id, "tsne.tasks", "3")
+    export_runs(mlflow_uri, tmp_path / "a")
+    (path,) = sorted((tmp_path / "a").rglob("*.json"))
+    field = read_record(path)["latents_tsne"]
+    assert (field["trials"], field["tasks"], field["task_index"]) == (2, 3, task_index.tolist())
+    assert field["z"][3][1] == round(float(z[3, 1]), 6) and len(field["z_untrained"]) == 6
+    assert "context_features" not in field  # most of a file's bytes; the dataset keeps the latents only
+    # import and export again: the same bytes, embedding included
+    fresh = f"sqlite:///{tmp_path / 'fresh.db'}"
+    import_records(load_records([tmp_path / "a"]), fresh, "results")
+    export_runs(fresh, tmp_path / "b")
+    assert path.read_bytes() == next((tmp_path / "b").rglob("*.json")).read_bytes()
+    # Fig. 6 from the dataset reads the embedding (6 latents over 3 tasks), not the last evaluation's latents
+    out = tmp_path / "fig"
+    assert reports_main(["tsne", "--results", str(tmp_path / "a"), "--env", "point-robot", "--out", str(out)]) == 0
+    table = (out / "tsne_point-robot.md").read_text(encoding="utf-8")
+    row = next(line for line in table.splitlines() if line.startswith("| PEARL (seed 0) |"))
+    assert row.split("|")[2:4] == [" 6 ", " 3 "] and float(row.split("|")[4]) > 0.9  # silhouette of the clusters
+
+
+def test_records_without_an_embedding_keep_their_bytes() -> None:
+    record = read_record(PEARL_POINT_ROBOT)
+    assert "latents_tsne" not in record and dumps(record) == PEARL_POINT_ROBOT.read_text(encoding="utf-8")

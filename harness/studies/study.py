@@ -53,6 +53,8 @@ TSNE_TRIALS = {"smoke": 2}
 separation scores take: an ML1 smoke run then embeds in about 20 s of one core (20 trials: over 3 minutes)."""
 TSNE_TRIALS_DEFAULT = 20
 TSNE_ARTIFACT = "latents_tsne.npz"
+"""The embedding's artifact name; `reports export` copies it into a results record (reports.results names it too:
+harness reaches reports only through studies/report.py)."""
 REPORT_DIR = Path("reports") / "out"
 
 

@@ -426,19 +426,29 @@ def render_tsne_runs(
             dst = Path(tmp) / run_id.replace("/", "_").replace(":", "_")
             found = (source.artifact(run_id, name, dst / Path(name).stem) for name in names)
             path = next((p for p in found if p is not None), None)
+            label = title.rsplit(" (seed", 1)[0]
             if path is None:
-                label = title.rsplit(" (seed", 1)[0]
                 skipped.append(f"{label}: run {run_id} has no {artifact}")
                 continue
             latents = Latents.from_npz(path).select(None if split == "all" else split)
-            if latents.references and split != "all":
-                with_refs.append((title, latents))
+            if latents.z.ndim < 2 or latents.z.shape[1] == 0:
+                skipped.append(f"{label}: no latent context (its z has no dimensions)")
+                continue
             labels = (
                 np.char.add(np.char.add(latents.split, "/"), latents.task_index.astype(str))
                 if split == "all"
                 else latents.task_index
             )
-            scores[title] = separation_scores(latents.z, labels, random_state)
+            try:
+                scores[title] = separation_scores(latents.z, labels, random_state)
+            except ReportInputError:  # e.g. a last evaluation's latents: one per task
+                skipped.append(
+                    f"{label}: run {run_id}'s {path.name} has too few latents per task to score"
+                    f" (a {TSNE_ARTIFACT} of several trials would: docs/reports.md)"
+                )
+                continue
+            if latents.references and split != "all":
+                with_refs.append((title, latents))
             panels.append(TsnePanel(title, embed(latents.z, random_state), labels, scores[title]))
             chance = np.unique(labels, return_counts=True)[1].max() / labels.size  # the majority-class guess
             lines.append(
@@ -446,7 +456,7 @@ def render_tsne_runs(
                 f"{scores[title]['silhouette']:.3f} | {scores[title]['probe_accuracy']:.3f} | {chance:.3f} |"
             )
     if not panels:
-        raise ReportInputError(f"no {artifact} to draw for {env}: " + "; ".join(skipped))
+        raise ReportInputError(f"nothing to draw for {env}: " + "; ".join(skipped))
     untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
     panels = [replace(panel, untrained=untrained.get(panel.title)) for panel in panels]
     out_dir.mkdir(parents=True, exist_ok=True)

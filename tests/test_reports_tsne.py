@@ -150,7 +150,7 @@ def test_render_tsne_reads_latents_artifacts(mlflow_uri: str, tmp_path: Path) ->
     assert float(metacard.split(" | ")[3]) > float(pearl.split(" | ")[3])  # tighter clusters separate better
     skipped = "no latents_tsne.npz or latents.npz"
     assert any(line.startswith("- skipped SFC: run ") and skipped in line for line in lines)
-    with pytest.raises(ReportInputError, match="no latents_tsne.npz or latents.npz to draw"):
+    with pytest.raises(ReportInputError, match=f"nothing to draw for faucet-close: SFC: run .* has {skipped}"):
         render_tsne(uri, tmp_path / "out", "faucet-close", ["tsne"], methods=["sfc"])
 
 

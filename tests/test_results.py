@@ -240,3 +240,14 @@ def test_a_tsne_embedding_travels_through_the_dataset_and_draws_fig6(tmp_path: P
 def test_records_without_an_embedding_keep_their_bytes() -> None:
     record = read_record(PEARL_POINT_ROBOT)
     assert "latents_tsne" not in record and dumps(record) == PEARL_POINT_ROBOT.read_text(encoding="utf-8")
+
+
+def test_fig6_from_runs_without_an_embedding_names_why_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["tsne", "--results", str(FIXTURES), "--env", "point-robot", "--out", str(tmp_path)]
+    assert reports_main(args) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("reports: error: nothing to draw for point-robot: PEARL: run ")
+    assert "latents.npz has too few latents per task to score" in line  # one per task: the last evaluation's
+    assert "SAC (memoryless): no latent context (its z has no dimensions)" in line

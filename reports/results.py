@@ -153,16 +153,19 @@ def _rounded(rows: np.ndarray) -> list[list[float]]:
 
 
 def tsne_field(npz: Mapping[str, np.ndarray] | None, tags: Mapping[str, str]) -> dict[str, Any] | None:
-    """The compact form of a ``latents_tsne.npz``: ``trials`` and ``tasks`` (its run's tags), ``split``,
+    """The compact form of a ``latents_tsne.npz``: ``trials`` and ``tasks`` (its run's tags, else counted
+    from ``task_index``), ``split``,
     ``task_index``, ``z`` and the untrained encoder's ``z_untrained`` (6 decimals). The raw context
     features of the npz are left out: [K, 2·O + A + 1] numbers would be most of the dataset's bytes."""
     if npz is None:
         return None
+    task_index = [int(i) for i in np.asarray(npz["task_index"])]
+    tasks = len(set(task_index))  # an embedding logged without the tags: its own counts
     field: dict[str, Any] = {
-        "trials": int(tags[TSNE_TRIAL_TAGS[0]]),
-        "tasks": int(tags[TSNE_TRIAL_TAGS[1]]),
+        "trials": int(tags.get(TSNE_TRIAL_TAGS[0], len(task_index) // max(tasks, 1))),
+        "tasks": int(tags.get(TSNE_TRIAL_TAGS[1], tasks)),
         "split": [str(s) for s in np.asarray(npz["split"])],
-        "task_index": [int(i) for i in np.asarray(npz["task_index"])],
+        "task_index": task_index,
         "z": _rounded(npz["z"]),
     }
     if "z_untrained" in npz:

@@ -20,7 +20,7 @@ from metacard.core.config import json_hash, to_json
 from reports.cli import main as reports_main
 from reports.exchange import export_runs, import_records
 from reports.pipeline import render_all
-from reports.results import ResultsError, config_hash, dumps, load_records, read_record, record_path
+from reports.results import ResultsError, config_hash, dumps, load_records, read_record, record_path, tsne_field
 from reports.sources import Combined, ResultsSource, StoreSource
 
 FIXTURES = Path(__file__).parent / "fixtures" / "results"
@@ -251,3 +251,10 @@ def test_fig6_from_runs_without_an_embedding_names_why_in_one_line(
     assert line.startswith("reports: error: nothing to draw for point-robot: PEARL: run ")
     assert "latents.npz has too few latents per task to score" in line  # one per task: the last evaluation's
     assert "SAC (memoryless): no latent context (its z has no dimensions)" in line
+
+
+def test_an_embedding_logged_without_its_tags_counts_trials_and_tasks_itself() -> None:
+    npz = {"z": np.zeros((8, 2)), "task_index": np.repeat(np.arange(4), 2), "split": np.full(8, "test")}
+    field = tsne_field(npz, {})
+    assert (field["trials"], field["tasks"]) == (2, 4)
+    assert tsne_field(npz, {"tsne.trials": "5", "tsne.tasks": "10"})["trials"] == 5  # the tags win

@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from harness.latents import read_agent_state, rebuild_agent  # noqa: E402
 from harness.reproduce import config_of  # noqa: E402
 from harness.suites import make_suite  # noqa: E402
-from harness.suites.inference import SUCCESS_RADIUS_M  # noqa: E402
+from harness.suites.inference import OBJECT_SLICE, SUCCESS_RADIUS_M  # noqa: E402
 from harness.training.protocol import evaluate  # noqa: E402
 from harness.training.vec_env import VecMetaEnv, VecStep  # noqa: E402
 from metacard.core.seeding import numpy_stream, torch_stream  # noqa: E402
@@ -53,12 +53,11 @@ TRACKED = {"reach": "tcp"}
 """What must reach the goal: the fingers' centre on reach (``tcp_center``, which Meta-World scores, not the
 observed end-effector position a few cm above it), the first object (``obs[4:7]``) on the other tasks
 of `SUCCESS_RADIUS_M`, whose radius each is measured against."""
-OBJECT = slice(4, 7)
 
 
 def position(env: object, obs: np.ndarray, what: str) -> np.ndarray:
     """Where the tracked thing of a Meta-World env is now (``obs``: the observation it just returned)."""
-    return np.asarray(env._env.tcp_center if what == "tcp" else obs[OBJECT], dtype=np.float64).copy()
+    return np.asarray(env._env.tcp_center if what == "tcp" else obs[OBJECT_SLICE], dtype=np.float64).copy()
 
 
 STREAMS = ("goal_paths", "goal_paths_act")

@@ -43,7 +43,7 @@ def task_parameters(suite: TaskSuite, env: str, split: str, index: np.ndarray) -
     for i in index:
         one.set_task(tasks[i])
         one.reset(0)
-        goals.append(np.asarray(one._env._target_pos, dtype=np.float64))
+        goals.append(one.goal)
     one.close()
     return np.asarray(goals)
 

@@ -29,7 +29,7 @@ def test_goal_hidden_from_the_policy_and_shown_to_the_oracle(name: str) -> None:
         env.set_task(task)
         oracle.set_task(task)
         obs, seen = env.reset(0), oracle.reset(0)
-        goal = np.asarray(env._env._target_pos)
+        goal = env.goal  # the goal Meta-World scores, which the oracle observes
         assert np.all(obs[-3:] == 0.0)  # ML1 hides the goal slice
         np.testing.assert_allclose(seen[-3:], goal, atol=1e-6)
         goals.append(goal)

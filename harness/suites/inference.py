@@ -90,7 +90,7 @@ def _measure_ml1(env: str, num_tasks: int, seed: int) -> InferenceRow:
         for task in tasks:
             meta_env.set_task(task)
             obs = meta_env.reset(seed)
-            goal = np.asarray(meta_env._env._target_pos, dtype=np.float64)  # the wrapped Meta-World env
+            goal = meta_env.goal
             goals.append(goal)
             offsets.append(goal - obs[OBJECT_SLICE].astype(np.float64))
     finally:

@@ -125,6 +125,17 @@ class ML1Env:
             diagnostics={k: float(info[k]) for k in self._diagnostics if k in info},
         )
 
+    @property
+    def goal(self) -> np.ndarray:
+        """[3] the task's goal position as Meta-World scores it (its ``_target_pos``; set by ``reset``), float64.
+        Hidden from the agent: the observation's goal slice is zero unless the task is observed."""
+        return np.asarray(self._env._target_pos, dtype=np.float64).copy()
+
+    @property
+    def tcp(self) -> np.ndarray:
+        """[3] the fingers' centre (Meta-World's ``tcp_center``, what reach's success measures), float64."""
+        return np.asarray(self._env.tcp_center, dtype=np.float64).copy()
+
     def _v2_info(self, obs: np.ndarray, action: np.ndarray) -> dict[str, Any]:
         """Meta-World's v2 ``info`` of the state just stepped; the v2 reward branches only read the state."""
         self._env.reward_function_version = "v2"

@@ -20,6 +20,16 @@ within 0.05 m of the goal), the object elsewhere (plate-slide: within 0.07 m; pu
   between their goals: 0 means one endpoint for every task. A goal spread near the success radius means
   one well-placed path succeeds on many tasks whatever the policy infers.
 
+With ``--swap`` (runs with a sampled belief z only: PEARL, MetaCARD, SFC, CCM's z), a second meta-test on
+the same streams plays every trial's exploration episodes unchanged and then scores task i on the belief
+inferred for task i+1 (cyclically). Two more columns:
+
+- **success, swapped z**: the scored success with another task's belief. Equal to **success**: the policy
+  does not use what z carries (or z carries nothing); lower: z carries the task and the policy follows it;
+- **hit z's goal**: the share of tasks whose swapped path passes within the success radius of the goal of
+  the task its z came from. A policy that follows its belief goes where the belief says, not to the goal
+  of the env it is in.
+
 On the runs measured so far **hit own goal** equalled the env's own success rate on every run: the recorded
 positions are the ones Meta-World scores.
 
@@ -57,10 +67,40 @@ of `SUCCESS_RADIUS_M`, whose radius each is measured against."""
 
 def position(env: object, obs: np.ndarray, what: str) -> np.ndarray:
     """Where the tracked thing of a Meta-World env is now (``obs``: the observation it just returned)."""
-    return np.asarray(env._env.tcp_center if what == "tcp" else obs[OBJECT_SLICE], dtype=np.float64).copy()
+    return env.tcp if what == "tcp" else np.asarray(obs[OBJECT_SLICE], dtype=np.float64)
 
 
 STREAMS = ("goal_paths", "goal_paths_act")
+
+
+class SwappedBelief:
+    """The agent, except that once every slot has ended its ``explore`` exploration episodes the sampled
+    beliefs move one slot down: the scored episode of slot i acts on the z drawn for slot i+1 (the last on
+    slot 0's). Everything else, including each slot's own context and its `belief_mean`, is the agent's."""
+
+    def __init__(self, agent: object, explore: int) -> None:
+        self._agent, self._explore = agent, explore
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._agent, name)
+
+    def reset(self, num_envs: int, generator: object) -> None:
+        self._agent.reset(num_envs, generator)
+        self._ended = np.zeros(num_envs, np.int64)
+        self._swapped = False
+
+    def end_episode(self, slots: np.ndarray, infer: bool) -> None:
+        self._agent.end_episode(slots, infer)
+        self._ended[slots] += 1
+        if not self._swapped and (self._ended == self._explore).all():
+            self._agent.z = torch.roll(self._agent.z, shifts=-1, dims=1)  # z: [K, E, Z], slot i <- slot i+1
+            self._swapped = True
+
+
+def swappable(agent: object) -> bool:
+    """Whether the agent acts on a sampled belief z [K, E, Z] of nonzero width that `SwappedBelief` can move."""
+    z = getattr(agent, "z", None)
+    return isinstance(z, torch.Tensor) and z.dim() == 3 and z.shape[-1] > 0
 
 
 @dataclass
@@ -90,7 +130,7 @@ class RecordingVec(VecMetaEnv):
 
     def reset(self, slot: int, seed: int) -> np.ndarray:
         obs = super().reset(slot, seed)
-        goal = np.asarray(self.envs[slot]._env._target_pos, dtype=np.float64).copy()
+        goal = self.envs[slot].goal
         start = position(self.envs[slot], obs, self.tracked)
         self._open[slot] = Episode(self._task[slot], self._count[slot], goal, [start])
         self._count[slot] += 1
@@ -104,9 +144,21 @@ class RecordingVec(VecMetaEnv):
         return out
 
 
-def meta_test_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], list[Episode], float, float]:
-    """One meta-test of the run's trained agent: its first (prior-belief) and its scored episodes, one per
-    test task, the scored episodes' success rate, and the success radius."""
+@dataclass
+class MetaTest:
+    first: list[Episode]
+    """Each test task's first (prior-belief) episode."""
+    scored: list[Episode]
+    """Each test task's scored episode."""
+    success: float
+    """The scored episodes' success rate."""
+    radius: float
+    """The task's success radius."""
+
+
+def meta_test_paths(record: dict, checkpoints: Path, *, swap: bool = False) -> MetaTest | None:
+    """One meta-test of the run's trained agent (``swap``: under `SwappedBelief`; None where the agent has
+    no belief to swap)."""
     cfg = config_of(record)
     found = sorted(checkpoints.glob(f"*/{cfg.config_hash}/checkpoint.pt"))
     if not found:
@@ -120,18 +172,26 @@ def meta_test_paths(record: dict, checkpoints: Path) -> tuple[list[Episode], lis
     try:
         agent = rebuild_agent(cfg, vec.obs_dim, vec.act_dim, state)
         protocol = replace(cfg.protocol, num_trials=1)
+        if swap:
+            agent.reset(len(tasks), torch_stream(cfg.seed, STREAMS[1]))  # builds z: the width to check
+            if not swappable(agent) or protocol.num_exploration_episodes == 0:
+                return None
+            agent = SwappedBelief(agent, protocol.num_exploration_episodes)
         result = evaluate(
             agent, vec, tasks, protocol, numpy_stream(cfg.seed, STREAMS[0]), torch_stream(cfg.seed, STREAMS[1])
         )
     finally:
         vec.close()
-    first = [ep for ep in vec.episodes if ep.number == 0]
-    scored = [ep for ep in vec.episodes if ep.number == protocol.num_exploration_episodes]
-    return first, scored, float(result.success_rate), radius
+    in_task_order = sorted(vec.episodes, key=lambda ep: ep.task)  # stable: one episode per (task, number)
+    first = [ep for ep in in_task_order if ep.number == 0]
+    scored = [ep for ep in in_task_order if ep.number == protocol.num_exploration_episodes]
+    return MetaTest(first, scored, float(result.success_rate), radius)
 
 
 def path_table(scored: list[Episode], radius: float) -> dict[str, float]:
-    """The columns of the printed table from the scored episodes (one per test task)."""
+    """The columns of the printed table from the scored episodes (one per test task, in task order);
+    ``hit_next``: the share of paths i within the radius of goal i+1 (cyclically), the goal of the task
+    whose belief a `SwappedBelief` meta-test gave path i."""
     paths = [np.asarray(ep.points) for ep in scored]
     goals = np.asarray([ep.goal for ep in scored])
     # closest[i, j]: the closest path i came to goal j
@@ -147,32 +207,43 @@ def path_table(scored: list[Episode], radius: float) -> dict[str, float]:
         "other": float(closest[off].mean()),
         "hit_own": float((np.diag(closest) <= radius).mean()),
         "hit_other": float((closest[off] <= radius).mean()),
+        "hit_next": float((np.roll(closest, -1, axis=1).diagonal() <= radius).mean()),
         "end_spread": spread(ends),
         "goal_spread": spread(goals),
     }
+
+
+def row(record: dict, checkpoints: Path, swap: bool) -> str:
+    """One run's row of the printed table."""
+    test = meta_test_paths(record, checkpoints)
+    t, prior = path_table(test.scored, test.radius), path_table(test.first, test.radius)["hit_own"]
+    cells = [f"{record['method']} {record['env']} s{record['seed']}", f"{test.success:.2f}", f"{prior:.2f}"]
+    cells += [f"{t[k]:.2f}" for k in ("hit_own", "hit_other")]
+    cells += [f"{t[k]:.3f}" for k in ("own", "other", "end_spread", "goal_spread")]
+    if swap:
+        swapped = meta_test_paths(record, checkpoints, swap=True)
+        if swapped is None:
+            cells += ["no belief", "no belief"]
+        else:
+            cells += [f"{swapped.success:.2f}", f"{path_table(swapped.scored, swapped.radius)['hit_next']:.2f}"]
+    return "| " + " | ".join(cells) + " |"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="+", type=Path, help="results files of finished ML1 runs")
     parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="the runs' checkpoint root")
+    parser.add_argument("--swap", action="store_true", help="also score each task on the next task's belief")
     args = parser.parse_args()
-    print("| run | success | first episode | hit own goal | hit other goal | own goal, m | other goal, m", end="")
-    print(" | end spread, m | goal spread, m |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    head = ["run", "success", "first episode", "hit own goal", "hit other goal", "own goal, m", "other goal, m"]
+    head += ["end spread, m", "goal spread, m"] + (["success, swapped z", "hit z's goal"] if args.swap else [])
+    print("| " + " | ".join(head) + " |")
+    print("|---|" + "---:|" * (len(head) - 1))
     for path in args.files:
         record = json.loads(path.read_text(encoding="utf-8"))
         if record["env"] not in SUCCESS_RADIUS_M:
             raise SystemExit(f"error: {path}: env {record['env']} is not one of {', '.join(SUCCESS_RADIUS_M)}")
-        first, scored, success, radius = meta_test_paths(record, args.checkpoints)
-        t = path_table(scored, radius)
-        prior = path_table(first, radius)["hit_own"]
-        print(
-            f"| {record['method']} {record['env']} s{record['seed']} | {success:.2f} | {prior:.2f} |"
-            f" {t['hit_own']:.2f} | {t['hit_other']:.2f} | {t['own']:.3f} | {t['other']:.3f} | {t['end_spread']:.3f} |"
-            f" {t['goal_spread']:.3f} |",
-            flush=True,
-        )
+        print(row(record, args.checkpoints, args.swap), flush=True)
 
 
 if __name__ == "__main__":

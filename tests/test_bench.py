@@ -102,3 +102,50 @@ def test_goal_paths_table_against_hand_computed_distances():
     assert t["hit_other"] == 1.0
     assert t["end_spread"] == pytest.approx(0.28)  # endpoints (0.28, 0, 0) and the origin
     assert t["goal_spread"] == pytest.approx(0.3)
+
+
+def test_goal_paths_hit_next_reads_the_goal_of_the_following_task():
+    gp = _goal_paths()
+    goals = [np.array([0.0, 0, 0]), np.array([0.2, 0, 0]), np.array([0.4, 0, 0])]
+    # path 0 ends at goal 1, path 1 at goal 1 (its own), path 2 at goal 0: hits of goal i+1 are 0 and 2
+    ends = [goals[1], goals[1], goals[0]]
+    scored = [gp.Episode(task=i, number=2, goal=g, points=[e]) for i, (g, e) in enumerate(zip(goals, ends))]
+    t = gp.path_table(scored, radius=0.05)
+    assert t["hit_next"] == pytest.approx(2 / 3)
+    assert t["hit_own"] == pytest.approx(1 / 3)
+
+
+class _Beliefs:
+    """The part of a set-encoder agent `SwappedBelief` touches: z [K, E, Z], redrawn at each episode's end."""
+
+    latent_dim = 1
+
+    def reset(self, num_envs, generator):
+        self.z = torch.zeros(1, num_envs, 1)
+
+    def end_episode(self, slots, infer):
+        for s in slots:
+            self.z[0, s, 0] = 10.0 * float(s) + (1.0 if infer else 0.5)
+
+
+def test_swapped_belief_moves_the_scored_z_one_slot_down_after_exploration():
+    gp = _goal_paths()
+    agent = gp.SwappedBelief(_Beliefs(), explore=2)
+    agent.reset(3, None)
+    assert gp.swappable(agent)
+    agent.end_episode(np.arange(3), infer=False)  # after episode 1: not yet
+    assert agent.z[0, :, 0].tolist() == [0.5, 10.5, 20.5]
+    agent.end_episode(np.array([0, 1]), infer=True)  # slot 2 has not ended its second episode: not yet
+    assert agent.z[0, :, 0].tolist() == [1.0, 11.0, 20.5]
+    agent.end_episode(np.array([2]), infer=True)  # all three explored: slot i acts on slot i+1's z
+    assert agent.z[0, :, 0].tolist() == [11.0, 21.0, 1.0]
+    assert agent.latent_dim == 1  # everything else is the agent's
+
+
+def test_a_memoryless_agent_has_no_belief_to_swap():
+    gp = _goal_paths()
+
+    class Memoryless:
+        z = torch.zeros(1, 3, 0)
+
+    assert not gp.swappable(Memoryless())

@@ -231,7 +231,8 @@ def render_all(
     written = _write_table1(tables, out_dir)
     written.update(_write_table1_csv(tables, out_dir))
     written.update(_write_adaptation(runs, out_dir, envs, method_order, final_window))
-    written.update(_write_if_any(out_dir, "aggregate.md", aggregate_markdown(runs, envs, method_order, reps, seed)))
+    aggregate = aggregate_markdown(runs, envs, method_order, reps, seed, final_window)
+    written.update(_write_if_any(out_dir, "aggregate.md", aggregate))
     written.update(_write_if_any(out_dir, "ablation.md", ablation_markdown(runs, envs, reps, seed, interval)))
     suites = ordered(runs["suite"], tuple(SUITE_SHORT_NAMES))
     curve_files, captions = _write_curves(curves, out_dir, envs, method_order, suites)
@@ -243,21 +244,27 @@ def render_all(
 
 
 def aggregate_markdown(
-    runs: pd.DataFrame, envs: Sequence[str] | None, method_order: Sequence[str], reps: int, seed: int
+    runs: pd.DataFrame,
+    envs: Sequence[str] | None,
+    method_order: Sequence[str],
+    reps: int,
+    seed: int,
+    final_window: int = 1,
 ) -> str | None:
-    """``aggregate.md``: one section per success-scored suite, one per env of a return-scored suite (returns of
-    different envs are not comparable); None without runs."""
+    """``aggregate.md``: one section per block of Table 1 (`table_blocks`) of a success-scored suite (the ML1
+    tasks apart from the ML1 controls), one per env of a return-scored suite (returns of different envs are not
+    comparable); None without runs."""
     sections = []
+    order = [*method_order, *(m for m in REFERENCE_METHODS if m not in method_order)]
     for suite in ordered(runs["suite"], tuple(SUITE_SHORT_NAMES)):
         suite_runs = runs[runs["suite"] == suite]
-        suite_envs = [env for env in envs if env in set(suite_runs["env"])] if envs else None
         if score_spec(suite).metric == "success_rate":
-            groups = [(suite_label(suite), suite_envs)]
+            groups = table_blocks(suite_runs, envs)
         else:
+            suite_envs = [env for env in envs if env in set(suite_runs["env"])] if envs else None
             groups = [(env_label(env), [env]) for env in (suite_envs or ordered(suite_runs["env"], ()))]
         for title, group_envs in groups:
-            order = [*method_order, *(m for m in REFERENCE_METHODS if m not in method_order)]
-            aggregate = build_aggregate(suite_runs, group_envs, order, reps=reps, seed=seed)
+            aggregate = build_aggregate(suite_runs, group_envs, order, reps=reps, seed=seed, final_window=final_window)
             sections.append(f"## {title}\n\n{to_markdown(aggregate)}")
     return "\n".join(sections) if sections else None
 

@@ -332,14 +332,17 @@ def build_aggregate(
     alpha: float = 0.05,
     seed: int = 0,
     decimals: int = 2,
+    final_window: int = 1,
 ) -> Table:
     """Aggregate over envs: per (method, variant), the IQM over its [seeds, envs] score
     matrix with a stratified-bootstrap (1 - alpha) CI, and the probability that
     ``reference`` improves on it, with its CI, for Train and Test.
 
     All envs must share one score; returns of several envs are refused (not comparable
-    without normalisation). A row whose score matrix is incomplete shows ``MISSING`` with
-    a note saying why. Without ``reference`` runs the probability columns are left out.
+    without normalisation). A row's matrix holds the seeds it finished on every env; a note
+    names the runs that left out, and a row with no such seed shows ``MISSING`` with a note
+    saying why. Without ``reference`` runs the probability columns are left out.
+    ``final_window``: as in `build_table1` (for the caption; ``frame`` already holds the scores).
     """
     envs = _select_envs(frame, envs)
     frame = frame[frame["env"].isin(envs)]
@@ -358,7 +361,7 @@ def build_aggregate(
         for r, (method, variant) in enumerate(row_keys)
     )
     return Table(
-        caption=_aggregate_caption(envs, reps, alpha, seed, decimals),
+        caption=_aggregate_caption(envs, reps, alpha, seed, decimals, final_window),
         label="tab:aggregate-" + "-".join(envs),
         row_header="Method",
         groups=tuple(groups),
@@ -386,25 +389,48 @@ def _aggregate_score(frame: pd.DataFrame, envs: Sequence[str]) -> ScoreSpec:
 def _score_matrices(
     frame: pd.DataFrame, envs: Sequence[str], spec: ScoreSpec, row_keys: Sequence[tuple[str, str]]
 ) -> tuple[Matrices, list[str]]:
-    """Every row's complete score matrix per split, and a note per row and split whose matrix is incomplete
-    (one note per row where both splits lack the same cells)."""
+    """Every row's score matrix per split, over the seeds it finished on every env (`_common_seeds`), and a
+    note per row and split whose matrix left runs out or is empty (one note per row where both splits say the
+    same)."""
     matrices: Matrices = {}
     notes = []
     for method, variant in row_keys:
-        failed = {}  # split -> why its score matrix is incomplete
+        said = {}  # split -> what its score matrix left out, or why there is none
         for split in SPLITS:
+            metric = metric_key(split, spec.metric)
             try:
-                matrix = score_matrix(frame, method, envs, metric_key(split, spec.metric), variant)
-                matrices[(method, variant, split)] = matrix * spec.scale
+                matrix = score_matrix(frame, method, envs, metric, variant)
             except ReportInputError as error:
-                failed[split] = str(error)
+                seeds, left_out = _common_seeds(frame, method, variant, envs, metric)
+                if not seeds:
+                    said[split] = str(error)
+                    continue
+                matrix = score_matrix(frame[frame["seed"].isin(seeds)], method, envs, metric, variant)
+                listed = ", ".join(str(seed) for seed in seeds)
+                said[split] = f"over seed{'s' * (len(seeds) > 1)} {listed} only, run on every env; left out: {left_out}"
+            matrices[(method, variant, split)] = matrix * spec.scale
         label = method_label(method, variant)
-        generic = {message.replace(f"eval/{split}/", "eval/{train,test}/") for split, message in failed.items()}
-        if len(failed) == len(SPLITS) and len(generic) == 1:
-            notes.append(f"{label}: {generic.pop()}")  # both splits lack the same cells: one note
+        generic = {message.replace(f"eval/{split}/", "eval/{train,test}/") for split, message in said.items()}
+        if len(said) == len(SPLITS) and len(generic) == 1:
+            notes.append(f"{label}: {generic.pop()}")  # both splits say the same: one note
         else:
-            notes.extend(f"{label} ({split}): {message}" for split, message in failed.items())
+            notes.extend(f"{label} ({split}): {message}" for split, message in said.items())
     return matrices, notes
+
+
+def _common_seeds(
+    frame: pd.DataFrame, method: str, variant: str, envs: Sequence[str], metric: str
+) -> tuple[list[int], str]:
+    """The seeds of (method, variant) with a finished ``metric`` on every env of ``envs``, and its other runs
+    (``"<env>/seed <k>, ..."``), which a complete [seeds, envs] matrix must leave out. Stratified bootstrap
+    and IQM need the same seeds on every env (rliable's score matrix); a campaign that runs seed 0 everywhere
+    first and seed 1 on some envs aggregates over seed 0."""
+    rows = frame[(frame["method"] == method) & (frame["variant"] == variant) & frame["env"].isin(envs)]
+    rows = rows.dropna(subset=[metric])
+    per_env = [set(rows.loc[rows["env"] == env, "seed"]) for env in envs]
+    seeds = sorted(set.intersection(*per_env)) if per_env else []
+    others = rows[~rows["seed"].isin(seeds)].sort_values(["env", "seed"])
+    return seeds, ", ".join(f"{env}/seed {seed}" for env, seed in zip(others["env"], others["seed"], strict=True))
 
 
 def _iqm_columns(
@@ -452,10 +478,13 @@ def _improvement_columns(
     return columns
 
 
-def _aggregate_caption(envs: Sequence[str], reps: int, alpha: float, seed: int, decimals: int) -> str:
+def _aggregate_caption(
+    envs: Sequence[str], reps: int, alpha: float, seed: int, decimals: int, final_window: int = 1
+) -> str:
     confidence = f"{100 * (1 - alpha):g}%"
     return (
-        f"Aggregate over {', '.join(env_label(env) for env in envs)}: interquartile mean over seeds × envs "
+        f"Aggregate over {', '.join(env_label(env) for env in envs)}{final_words(final_window)}: interquartile"
+        " mean over seeds × envs "
         f"and probability of improvement (rliable), each with a {confidence} stratified-bootstrap "
         f"percentile CI ({reps} resamples, seed {seed}); {tie_rule(decimals).replace('mean', 'IQM')}."
     )

@@ -484,3 +484,16 @@ def test_several_blocks_make_one_html_document_with_one_style_sheet(runs) -> Non
     assert page.count("<html") == 1 and page.count("<style>") == 1 and page.count("<table ") == 2
     body = one[one.index("<table ") : one.index("</table>")]
     assert page.count(body) == 2  # each block's cells as a table alone renders them
+
+
+def test_aggregate_uses_the_seeds_a_row_finished_on_every_env_and_names_the_rest(runs) -> None:
+    ml1 = runs[runs["suite"] == "metaworld-ml1"]
+    # PEARL without its button-press seed 2: seeds 0 and 1 on both envs, seed 2 on door-close only
+    partial = ml1[~((ml1["method"] == "pearl") & (ml1["env"] == "button-press") & (ml1["seed"] == 2))]
+    table = build_aggregate(partial, reps=300)
+    rows = {row.label: row for row in table.rows}
+    iqm_train = table.groups.index("IQM success rate (%)") * 2
+    # PEARL train over seeds 0, 1: door-close 100, 100 | button-press 80, 90 -> drop 80 and one 100 -> 95
+    assert rows["PEARL"].cells[iqm_train].text.startswith("95.00 [")
+    assert "PEARL: over seeds 0, 1 only, run on every env; left out: door-close/seed 2" in table.notes
+    assert rows["SFC"].cells[iqm_train].text == MISSING  # door-close only: no seed on every env

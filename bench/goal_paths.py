@@ -35,7 +35,9 @@ positions are the ones Meta-World scores.
 
     python bench/goal_paths.py results/small/reach/*/seed0.json --checkpoints /work/campaign/wt/checkpoints
 
-Costs one meta-test per run (test tasks × episodes per trial episodes; about a minute of one core on reach).
+Costs one meta-test per run (test tasks × episodes per trial episodes; about a minute of one core on reach),
+two with ``--swap``; ``--trials K`` repeats each K times on their own streams and prints the means (ten test
+tasks make one meta-test's rates steps of 0.1).
 """
 
 from __future__ import annotations
@@ -71,6 +73,11 @@ def position(env: object, obs: np.ndarray, what: str) -> np.ndarray:
 
 
 STREAMS = ("goal_paths", "goal_paths_act")
+
+
+def streams(trial: int) -> tuple[str, str]:
+    """The env and acting stream names of meta-test ``trial`` (0: `STREAMS`, so one trial keeps its numbers)."""
+    return STREAMS if trial == 0 else (f"{STREAMS[0]}/{trial}", f"{STREAMS[1]}/{trial}")
 
 
 class SwappedBelief:
@@ -156,9 +163,9 @@ class MetaTest:
     """The task's success radius."""
 
 
-def meta_test_paths(record: dict, checkpoints: Path, *, swap: bool = False) -> MetaTest | None:
-    """One meta-test of the run's trained agent (``swap``: under `SwappedBelief`; None where the agent has
-    no belief to swap)."""
+def meta_test_paths(record: dict, checkpoints: Path, *, swap: bool = False, trial: int = 0) -> MetaTest | None:
+    """One meta-test of the run's trained agent on the streams of ``trial`` (``swap``: under `SwappedBelief`;
+    None where the agent has no belief to swap)."""
     cfg = config_of(record)
     found = sorted(checkpoints.glob(f"*/{cfg.config_hash}/checkpoint.pt"))
     if not found:
@@ -166,6 +173,7 @@ def meta_test_paths(record: dict, checkpoints: Path, *, swap: bool = False) -> M
     torch.set_num_threads(1)
     state = read_agent_state(cfg, found[0])
     tracked, radius = TRACKED.get(cfg.env, "object"), SUCCESS_RADIUS_M[cfg.env]
+    env_stream, act_stream = streams(trial)
     suite = make_suite(cfg.env, cfg.seed, cfg.suite)
     tasks = suite.test_tasks
     vec = RecordingVec([suite.make_env() for _ in tasks], cfg.horizon, tracked)
@@ -173,12 +181,12 @@ def meta_test_paths(record: dict, checkpoints: Path, *, swap: bool = False) -> M
         agent = rebuild_agent(cfg, vec.obs_dim, vec.act_dim, state)
         protocol = replace(cfg.protocol, num_trials=1)
         if swap:
-            agent.reset(len(tasks), torch_stream(cfg.seed, STREAMS[1]))  # builds z: the width to check
+            agent.reset(len(tasks), torch_stream(cfg.seed, act_stream))  # builds z: the width to check
             if not swappable(agent) or protocol.num_exploration_episodes == 0:
                 return None
             agent = SwappedBelief(agent, protocol.num_exploration_episodes)
         result = evaluate(
-            agent, vec, tasks, protocol, numpy_stream(cfg.seed, STREAMS[0]), torch_stream(cfg.seed, STREAMS[1])
+            agent, vec, tasks, protocol, numpy_stream(cfg.seed, env_stream), torch_stream(cfg.seed, act_stream)
         )
     finally:
         vec.close()
@@ -213,19 +221,34 @@ def path_table(scored: list[Episode], radius: float) -> dict[str, float]:
     }
 
 
-def row(record: dict, checkpoints: Path, swap: bool) -> str:
-    """One run's row of the printed table."""
-    test = meta_test_paths(record, checkpoints)
-    t, prior = path_table(test.scored, test.radius), path_table(test.first, test.radius)["hit_own"]
-    cells = [f"{record['method']} {record['env']} s{record['seed']}", f"{test.success:.2f}", f"{prior:.2f}"]
-    cells += [f"{t[k]:.2f}" for k in ("hit_own", "hit_other")]
-    cells += [f"{t[k]:.3f}" for k in ("own", "other", "end_spread", "goal_spread")]
+def trial_columns(record: dict, checkpoints: Path, swap: bool, trial: int) -> dict[str, float] | None:
+    """One meta-test's columns (`path_table`, plus success, first episode), or None where ``swap`` finds no belief."""
+    test = meta_test_paths(record, checkpoints, swap=swap, trial=trial)
+    if test is None:
+        return None
+    return {
+        **path_table(test.scored, test.radius),
+        "success": test.success,
+        "first": path_table(test.first, test.radius)["hit_own"],
+    }
+
+
+def row(record: dict, checkpoints: Path, swap: bool, trials: int) -> str:
+    """One run's row of the printed table: each column's mean over ``trials`` meta-tests on their own streams."""
+
+    def mean(columns: list[dict[str, float]], key: str) -> float:
+        return float(np.mean([c[key] for c in columns]))
+
+    plain = [trial_columns(record, checkpoints, False, t) for t in range(trials)]
+    cells = [f"{record['method']} {record['env']} s{record['seed']}"]
+    cells += [f"{mean(plain, k):.2f}" for k in ("success", "first", "hit_own", "hit_other")]
+    cells += [f"{mean(plain, k):.3f}" for k in ("own", "other", "end_spread", "goal_spread")]
     if swap:
-        swapped = meta_test_paths(record, checkpoints, swap=True)
-        if swapped is None:
+        swapped = [trial_columns(record, checkpoints, True, t) for t in range(trials)]
+        if None in swapped:
             cells += ["no belief", "no belief"]
         else:
-            cells += [f"{swapped.success:.2f}", f"{path_table(swapped.scored, swapped.radius)['hit_next']:.2f}"]
+            cells += [f"{mean(swapped, k):.2f}" for k in ("success", "hit_next")]
     return "| " + " | ".join(cells) + " |"
 
 
@@ -234,7 +257,10 @@ def main() -> None:
     parser.add_argument("files", nargs="+", type=Path, help="results files of finished ML1 runs")
     parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="the runs' checkpoint root")
     parser.add_argument("--swap", action="store_true", help="also score each task on the next task's belief")
+    parser.add_argument("--trials", type=int, default=1, help="meta-tests per run, each on its own streams (means)")
     args = parser.parse_args()
+    if args.trials < 1:
+        parser.error("--trials must be >= 1")
     head = ["run", "success", "first episode", "hit own goal", "hit other goal", "own goal, m", "other goal, m"]
     head += ["end spread, m", "goal spread, m"] + (["success, swapped z", "hit z's goal"] if args.swap else [])
     print("| " + " | ".join(head) + " |")
@@ -243,7 +269,7 @@ def main() -> None:
         record = json.loads(path.read_text(encoding="utf-8"))
         if record["env"] not in SUCCESS_RADIUS_M:
             raise SystemExit(f"error: {path}: env {record['env']} is not one of {', '.join(SUCCESS_RADIUS_M)}")
-        print(row(record, args.checkpoints, args.swap), flush=True)
+        print(row(record, args.checkpoints, args.swap, args.trials), flush=True)
 
 
 if __name__ == "__main__":

@@ -149,3 +149,9 @@ def test_a_memoryless_agent_has_no_belief_to_swap():
         z = torch.zeros(1, 3, 0)
 
     assert not gp.swappable(Memoryless())
+
+
+def test_goal_paths_trial_zero_keeps_the_single_meta_test_streams_and_others_get_their_own():
+    gp = _goal_paths()
+    assert gp.streams(0) == gp.STREAMS
+    assert len({gp.streams(t) for t in range(3)}) == 3

@@ -187,14 +187,17 @@ REVEALED_NOTE = (
 )
 
 
-def _difference_cell(x: np.ndarray, y: np.ndarray, decimals: int) -> Cell:
-    """``mean(y) − mean(x)`` with Welch's 95 % t interval (docs/reports.md); one seed in an arm: ``(n=1)``."""
+def _difference_cell(x: np.ndarray, y: np.ndarray, decimals: int, bound: float | None = None) -> Cell:
+    """``mean(y) − mean(x)`` with Welch's 95 % t interval (docs/reports.md), clipped to ±``bound`` where given
+    (the widest a difference of two bounded scores can be); one seed in an arm: ``(n=1)``."""
     if x.size == 0 or y.size == 0:
         return Cell(MISSING)
     delta = float(y.mean() - x.mean())
     if x.size < 2 or y.size < 2:
         return Cell(f"{delta:.{decimals}f} (n={min(x.size, y.size)})")
     low, high = welch_interval(x, y)
+    if bound is not None:  # 2 seeds per arm: 1-3 degrees of freedom, a t quantile of 4-13
+        low, high = max(low, -bound), min(high, bound)
     return Cell(_interval_text(delta, low, high, decimals))
 
 
@@ -214,7 +217,8 @@ def _gap_row(frame: pd.DataFrame, envs: Sequence[str], specs: dict[str, ScoreSpe
                 * spec.scale
                 for m in (sac, oracle)
             }
-            cells.append(_difference_cell(arm[sac], arm[oracle], decimals))
+            bound = None if spec.bounds is None else spec.bounds[1] - spec.bounds[0]  # success: ±100 points
+            cells.append(_difference_cell(arm[sac], arm[oracle], decimals, bound))
     return Row(f"Inference gap ({oracle} − {sac})", tuple(cells))
 
 
@@ -259,7 +263,8 @@ def build_table1(
     if gap is not None:
         notes += (
             "Inference gap: the oracle's mean minus the memoryless SAC's, with Welch's 95 % t interval where both"
-            " have two or more seeds; it is what task inference can add on this task at this budget.",
+            " have two or more seeds (on success rates clipped to ±100, the widest a difference of two success"
+            " rates can be); it is what task inference can add on this task at this budget.",
         )
     if set(envs) & GOAL_REVEALED_ENVS:
         notes += (REVEALED_NOTE,)

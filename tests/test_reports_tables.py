@@ -497,3 +497,13 @@ def test_aggregate_uses_the_seeds_a_row_finished_on_every_env_and_names_the_rest
     assert rows["PEARL"].cells[iqm_train].text.startswith("95.00 [")
     assert "PEARL: over seeds 0, 1 only, run on every env; left out: door-close/seed 2" in table.notes
     assert rows["SFC"].cells[iqm_train].text == MISSING  # door-close only: no seed on every env
+
+
+def test_inference_gap_interval_is_clipped_to_the_widest_difference_of_success_rates() -> None:
+    from reports.tables import _difference_cell
+
+    sac, oracle = np.array([0.0, 40.0]), np.array([50.0, 90.0])  # percent; two seeds an arm: 2 df
+    low, high = welch_interval(sac, oracle)
+    assert high > 100.0  # 50 + t(0.975, 2) · √800 ≈ 171.7: wider than any difference of success rates
+    assert _difference_cell(sac, oracle, 2, bound=100.0).text == f"50.00 [{low:.2f}, 100.00]"
+    assert _difference_cell(sac, oracle, 2).text == f"50.00 [{low:.2f}, {high:.2f}]"  # returns: unbounded

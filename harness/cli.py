@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from harness.catalog import BUDGETS, METHOD_VARIANTS
-from harness.training.diagnostics import collapse_hint, verdict
+from harness.training.diagnostics import collapse_hint, overestimation_hint, verdict
 
 STUDIES = ("paper_table", "ablation", "tsne")  # harness.studies.study.STUDY_NAMES, without its imports at parse time
 
@@ -458,16 +458,26 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"{prefix}finished: MLflow run {out.run_id} in {opts.tracking_uri}")
         for k, v in sorted(summary.items()):
             print(f"  {k} = {v:.4f}")
-        hints = [verdict(out.metrics)]
-        if "eval/test/success_rate" in out.metrics:
-            from harness.store.tracking import metric_history
-
-            hints.append(collapse_hint(metric_history(opts.tracking_uri, out.run_id, "eval/test/success_rate")))
-        for hint in filter(None, hints):
+        for hint in _hints(opts.tracking_uri, out.run_id, out.metrics):
             smoke = cfg.budget == "smoke"
             expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
             print(f"{prefix}hint: {hint} (docs/metrics.md, Diagnostics{expected})")
     return 0
+
+
+def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
+    """The end-of-run hints (docs/metrics.md, Diagnostics): the last iteration's `verdict`, and from the
+    run's history in the store the learned-then-lost success curve and the runaway critic."""
+    from harness.store.tracking import metric_history
+
+    hints = [verdict(metrics)]
+    if "eval/test/success_rate" in metrics:
+        hints.append(collapse_hint(metric_history(uri, run_id, "eval/test/success_rate")))
+    if "train/q_mean" in metrics:
+        hints.append(
+            overestimation_hint(*(metric_history(uri, run_id, k) for k in ("train/q_mean", "diag/replay_return")))
+        )
+    return [hint for hint in hints if hint]
 
 
 def _list() -> str:

@@ -17,6 +17,7 @@ from harness.training.diagnostics import (
     ReplayReturn,
     collapse_hint,
     log_pi_above_uniform,
+    overestimation_hint,
     reduce_episode,
     returns_to_go,
     verdict,
@@ -175,3 +176,25 @@ def test_ml1_logs_only_the_diagnostics_a_task_measures() -> None:
         "faucet-close": {"obj_to_target", "near_object"},
         "button-press": {"obj_to_target", "near_object", "grasp_success"},
     }
+
+
+def _steps(values: list[float]) -> list[tuple[int, float]]:
+    return [(1_000 * (i + 1), v) for i, v in enumerate(values)]
+
+
+def test_overestimation_hint_flags_a_critic_that_runs_away_from_the_returns() -> None:
+    g = _steps([100.0] * 8)
+    # Q/G: 2.5 2.8 2.9 3.0 | 2.9 4.0 5.5 6.5 -> the second half's lowest 2.9 (at 5,000), the end 6.5 >= 2 x 2.9
+    runaway = _steps([250.0, 280.0, 290.0, 300.0, 290.0, 400.0, 550.0, 650.0])
+    assert overestimation_hint(runaway, g) == (
+        "mean Q rose from 2.9× the replayed discounted return at 5,000 env steps to 6.5× at the end"
+        " (critic overestimation)"
+    )
+    # Q rising with G at ~3x (a learning critic, reach and plate-slide at small): no hint
+    learning = _steps([3.0 * r for r in (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0, 160.0)])
+    assert overestimation_hint(learning, _steps([20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0, 160.0])) is None
+    # above 5x at the end but not twice the second half's low (3.5 -> 6.0): no hint
+    assert overestimation_hint(_steps([300.0, 300, 300, 300, 350, 400, 500, 600]), g) is None
+    # ratios only where G > 1: with G = 0.5 at the last step, the end ratio is the seventh, 5.5 < 2 x 2.9
+    assert overestimation_hint(runaway, g[:-1] + [(8_000, 0.5)]) is None
+    assert overestimation_hint(runaway[:3], g[:3]) is None  # too short a history

@@ -124,3 +124,37 @@ def collapse_hint(history: Sequence[tuple[int, float]]) -> str | None:
         f"test success fell from {values[best]:.2f} at {history[best][0]:,} env steps to {end:.2f}"
         " over the last two evaluations (learned, then lost)"
     )
+
+
+OVERESTIMATION_END_RATIO = 5.0
+"""Mean Q over the replayed return G at the end of a run above which `overestimation_hint` may fire. Finished
+`small` runs at b4e4adf on reach and plate-slide (sac, oracle, PEARL, MetaCARD; 16 runs) end at 2.0-3.3 and
+never pass 3.8; handle-press learns at 3-4."""
+
+OVERESTIMATION_GROWTH = 2.0
+"""How many times its lowest value over the run's second half the end ratio must reach (the 16 runs: ≤ 1.7)."""
+
+
+def overestimation_hint(q: Sequence[tuple[int, float]], g: Sequence[tuple[int, float]]) -> str | None:
+    """A one-line hint when the critic's mean Q runs away from the returns it is fit to, else None.
+
+    ``q``, ``g``: the run's (env step, value) of ``train/q_mean`` and ``diag/replay_return``. The ratio
+    Q/G is taken at every step both were logged with G > 1; flagged when its last value is above
+    `OVERESTIMATION_END_RATIO` and at least `OVERESTIMATION_GROWTH` times its minimum over the second half
+    of those steps: Q keeps rising while the data's returns do not, which `verdict`'s 10× gap only sees late.
+    Measured on sac reach at small, seed 1 (aba3b26921fc78de): 2.9 at 67,500 env steps, its best test
+    success (0.6), then 6.3 at the end with test success 0.
+    """
+    returns = dict(g)
+    ratios = [(step, value / returns[step]) for step, value in q if returns.get(step, 0.0) > 1.0]
+    if len(ratios) < 4:
+        return None
+    second_half = ratios[len(ratios) // 2 :]
+    low_step, low = min(second_half, key=lambda sr: sr[1])
+    end = ratios[-1][1]
+    if end <= OVERESTIMATION_END_RATIO or end < OVERESTIMATION_GROWTH * low:
+        return None
+    return (
+        f"mean Q rose from {low:.1f}× the replayed discounted return at {low_step:,} env steps to {end:.1f}× at"
+        " the end (critic overestimation)"
+    )

@@ -2,12 +2,14 @@
 
 Each line is the mean over seeds with a 95 % Student-t confidence band (mean ± t·SE over
 seeds; with 3 seeds a bootstrap would be too narrow), clipped to the score's range (0-100 %
-for success rates). Seeds are evaluated at slightly different env steps, so each seed is
-linearly interpolated onto a common grid spanning the steps all seeds reached (never
-extrapolated). The legend's title says what lines and bands are and over how many seeds;
-the y-axis spans the score's range (``style.set_score_limits``); colours, dashes and markers
-are fixed per method (``style.line_style``). Figures are ``matplotlib.figure.Figure``
-objects on the Agg canvas (no pyplot state); write them with ``style.save_figure``.
+for success rates). With two seeds the band is their range instead (`T_BAND_MIN_SEEDS`): at
+one degree of freedom t is 12.7 and the interval covers the whole axis, hiding every line.
+Seeds are evaluated at slightly different env steps, so each seed is linearly interpolated
+onto a common grid spanning the steps all seeds reached (never extrapolated). The legend's
+title says what lines and bands are and over how many seeds; the y-axis spans the score's
+range (``style.set_score_limits``); colours, dashes and markers are fixed per method
+(``style.line_style``). Figures are ``matplotlib.figure.Figure`` objects on the Agg canvas
+(no pyplot state); write them with ``style.save_figure``.
 """
 
 from __future__ import annotations
@@ -33,7 +35,16 @@ from reports.labels import (
     score_spec,
 )
 from reports.stats import t_interval
-from reports.style import LineStyle, band_caption, figure_text, format_steps, line_style, set_score_limits, styled
+from reports.style import (
+    T_BAND_MIN_SEEDS,
+    LineStyle,
+    band_caption,
+    figure_text,
+    format_steps,
+    line_style,
+    set_score_limits,
+    styled,
+)
 
 CONFIDENCE = 0.95
 
@@ -57,7 +68,7 @@ def curve_band(
     """Band of one curve: ``curve`` holds the ``load_curves`` rows of one (method, variant,
     env, split, metric), one or more seeds. The grid is ``num_points`` steps from the
     latest first step to the earliest last step over seeds; values are multiplied by
-    ``scale``. One seed gives a band of zero width."""
+    ``scale``. Two seeds give their range, one seed a band of zero width."""
     per_seed = [group.sort_values("step") for _, group in curve.groupby("seed")]
     if not per_seed:
         raise ReportInputError("curve_band of an empty curve")
@@ -71,6 +82,8 @@ def curve_band(
     grid = np.union1d(line, evaluated)  # [P]: the interpolation grid and every evaluated step
     values = np.stack([np.interp(grid, group["step"], group["value"]) for group in per_seed]) * scale  # [S, P]
     mean, low, high = t_interval(values, alpha)
+    if len(per_seed) < T_BAND_MIN_SEEDS:
+        low, high = values.min(axis=0), values.max(axis=0)
     return CurveBand(grid, mean, low, high, len(per_seed), np.searchsorted(grid, evaluated))
 
 

@@ -154,13 +154,23 @@ def set_score_limits(axes: Axes, spec: ScoreSpec, values: Sequence[float] = ()) 
         axes.set_ylim(min(values) - 1.0, max(values) + 1.0)
 
 
+T_BAND_MIN_SEEDS = 3
+"""Fewest seeds whose curve band is the Student-t interval of the mean; below it, the seeds' min-max range
+(at one degree of freedom t is 12.7 and the interval covers the whole axis)."""
+
+
 def band_caption(n_seeds: Sequence[int], confidence: float = 0.95) -> str:
     """What a curve figure's lines and bands are, e.g. ``"mean over 3 seeds ± 95 % t-CI"``."""
     low, high = min(n_seeds), max(n_seeds)
     seeds = f"{low} seed{'s' if high > 1 else ''}" if low == high else f"{low}-{high} seeds"
     if high == 1:
         return f"one seed per line ({seeds}): no confidence band"
-    return f"lines: mean over {seeds}; bands: {100 * confidence:g} % Student-t CI of the mean"
+    t_band = f"{100 * confidence:g} % Student-t CI of the mean"
+    if high < T_BAND_MIN_SEEDS:
+        return f"lines: mean over {seeds}; bands: range of the seeds"
+    if low < T_BAND_MIN_SEEDS:
+        return f"lines: mean over {seeds}; bands: {t_band} ({T_BAND_MIN_SEEDS}+ seeds), range of the seeds (fewer)"
+    return f"lines: mean over {seeds}; bands: {t_band}"
 
 
 def save_figure(figure: Figure, out_dir: Path, stem: str, formats: Sequence[str] = FORMATS) -> Mapping[str, Path]:

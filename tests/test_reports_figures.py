@@ -72,7 +72,7 @@ def test_learning_curves_figure(tmp_path: Path) -> None:
     assert success.get_xlabel() == "environment steps"
     title, labels = _legend(figure)
     assert labels == ["PEARL", "MetaCARD"]
-    assert title == "lines: mean over 2 seeds; bands: 95 % Student-t CI of the mean"
+    assert title == "lines: mean over 2 seeds; bands: range of the seeds"
     assert figure.get_suptitle() == "Meta-test performance, Meta-World ML1"
     pearl, metacard = success.get_lines()
     assert to_hex(pearl.get_color()) == METHOD_STYLES["pearl"].colour.lower()

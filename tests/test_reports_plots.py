@@ -27,10 +27,16 @@ def test_curve_band_interpolates_seeds_onto_the_common_step_range() -> None:
     band = curve_band(curve, num_points=20)
     np.testing.assert_allclose(band.steps, np.arange(10, 201, 10))  # from the latest start to the earliest end
     at_100 = int(np.flatnonzero(band.steps == 100)[0])
-    # seed 0 is 1.0 at step 100, seed 1 interpolates to 0.9: mean 0.95, SE 0.05, t(0.975, 1) = 12.706.
+    # seed 0 is 1.0 at step 100, seed 1 interpolates to 0.9: mean 0.95; two seeds: the band is their range
     assert band.mean[at_100] == pytest.approx(0.95)
-    assert band.high[at_100] - band.mean[at_100] == pytest.approx(12.7062047 * 0.05)
+    assert (band.low[at_100], band.high[at_100]) == pytest.approx((0.9, 1.0))
     assert band.n_seeds == 2
+    # a third seed (1.1 at step 100): mean 1.0, SE 0.1/√3, t(0.975, 2) = 4.3027
+    third = _curve("pearl", "default", "door-close", "metaworld-ml1", 2, [0, 100, 200], [0.1, 1.1, 2.1])
+    three = curve_band(pd.concat([curve, third]), num_points=20)
+    at_100 = int(np.flatnonzero(three.steps == 100)[0])
+    assert three.mean[at_100] == pytest.approx(1.0)
+    assert three.high[at_100] - three.mean[at_100] == pytest.approx(4.3026527 * 0.1 / np.sqrt(3))
 
 
 def test_curve_band_of_one_seed_has_no_width_and_disjoint_seeds_raise() -> None:
@@ -93,3 +99,14 @@ def test_markers_sit_only_on_evaluated_steps() -> None:
         ]
     )
     assert curve_band(two, num_points=7).steps[curve_band(two, num_points=7).measured].tolist() == [50, 100, 150, 200]
+
+
+def test_band_caption_names_the_band_each_seed_count_gets() -> None:
+    from reports.style import band_caption
+
+    assert band_caption([1]) == "one seed per line (1 seed): no confidence band"
+    assert band_caption([1, 2]) == "lines: mean over 1-2 seeds; bands: range of the seeds"
+    assert band_caption([3]) == "lines: mean over 3 seeds; bands: 95 % Student-t CI of the mean"
+    assert band_caption([2, 5]) == (
+        "lines: mean over 2-5 seeds; bands: 95 % Student-t CI of the mean (3+ seeds), range of the seeds (fewer)"
+    )

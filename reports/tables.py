@@ -345,7 +345,7 @@ def build_aggregate(
 
     All envs must share one score; returns of several envs are refused (not comparable
     without normalisation). A row's matrix holds the seeds it finished on every env; a note
-    names the runs that left out, and a row with no such seed shows ``MISSING`` with a note
+    names the runs it left out, and a row with no such seed shows ``MISSING`` with a note
     saying why. Without ``reference`` runs the probability columns are left out.
     ``final_window``: as in `build_table1` (for the caption; ``frame`` already holds the scores).
     """

@@ -127,12 +127,12 @@ def collapse_hint(history: Sequence[tuple[int, float]]) -> str | None:
 
 
 OVERESTIMATION_END_RATIO = 5.0
-"""Mean Q over the replayed return G at the end of a run above which `overestimation_hint` may fire. Finished
-`small` runs at b4e4adf on reach and plate-slide (sac, oracle, PEARL, MetaCARD; 16 runs) end at 2.0-3.3 and
-never pass 3.8; handle-press learns at 3-4."""
+"""Mean Q over the replayed return G at the end of a run above which `overestimation_hint` may fire. Of the 16
+finished `small` runs at b4e4adf on reach and plate-slide (sac, oracle, PEARL, MetaCARD), the 15 that did not
+collapse end at 2.0-3.3 and never pass 3.8; handle-press learns at 3-4."""
 
 OVERESTIMATION_GROWTH = 2.0
-"""How many times its lowest value over the run's second half the end ratio must reach (the 16 runs: ≤ 1.7)."""
+"""How many times its lowest value over the run's second half the end ratio must reach (those 15: ≤ 1.7)."""
 
 
 def overestimation_hint(q: Sequence[tuple[int, float]], g: Sequence[tuple[int, float]]) -> str | None:
@@ -142,8 +142,8 @@ def overestimation_hint(q: Sequence[tuple[int, float]], g: Sequence[tuple[int, f
     Q/G is taken at every step both were logged with G > 1; flagged when its last value is above
     `OVERESTIMATION_END_RATIO` and at least `OVERESTIMATION_GROWTH` times its minimum over the second half
     of those steps: Q keeps rising while the data's returns do not, which `verdict`'s 10× gap only sees late.
-    Measured on sac reach at small, seed 1 (aba3b26921fc78de): 2.9 at 67,500 env steps, its best test
-    success (0.6), then 6.3 at the end with test success 0.
+    Measured on sac reach at small, seed 1 (aba3b26921fc78de): 2.9 at 66,000 env steps, next to its best
+    test success (0.6 at 67,500), then 6.3 at the end with test success 0.
     """
     returns = dict(g)
     ratios = [(step, value / returns[step]) for step, value in q if returns.get(step, 0.0) > 1.0]

@@ -81,9 +81,10 @@ def curve_band(
     line = np.linspace(start, stop, num_points) if stop > start else np.array([float(start)])
     grid = np.union1d(line, evaluated)  # [P]: the interpolation grid and every evaluated step
     values = np.stack([np.interp(grid, group["step"], group["value"]) for group in per_seed]) * scale  # [S, P]
-    mean, low, high = t_interval(values, alpha)
     if len(per_seed) < T_BAND_MIN_SEEDS:
-        low, high = values.min(axis=0), values.max(axis=0)
+        mean, low, high = values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+    else:
+        mean, low, high = t_interval(values, alpha)
     return CurveBand(grid, mean, low, high, len(per_seed), np.searchsorted(grid, evaluated))
 
 

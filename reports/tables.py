@@ -196,7 +196,7 @@ def _difference_cell(x: np.ndarray, y: np.ndarray, decimals: int, bound: float |
     if x.size < 2 or y.size < 2:
         return Cell(f"{delta:.{decimals}f} (n={min(x.size, y.size)})")
     low, high = welch_interval(x, y)
-    if bound is not None:  # 2 seeds per arm: 1-3 degrees of freedom, a t quantile of 4-13
+    if bound is not None:  # two seeds an arm: 1-2 degrees of freedom, a t quantile of 4.3-12.7
         low, high = max(low, -bound), min(high, bound)
     return Cell(_interval_text(delta, low, high, decimals))
 

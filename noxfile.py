@@ -9,6 +9,9 @@ import nox
 
 nox.options.default_venv_backend = "none"
 nox.options.sessions = ["lint", "tests"]
+TSNE_ENVS = ("faucet-close", "plate-slide")
+"""Fig. 6's tasks from the dataset: the paper's faucet-close, and plate-slide, whose goal the first observation
+does not show (faucet-close's sits at a fixed offset of the faucet: docs/reports.md, "Which task")."""
 PY = sys.executable  # nox with venv_backend="none" would otherwise take `python` from PATH
 
 
@@ -46,7 +49,7 @@ def smoke(session: nox.Session) -> None:
 def paper_table(session: nox.Session) -> None:
     """Table 1 and Figs. 2-5: every method x ML1 tasks x seeds 0 1 2 (reused when finished); docs/studies.md.
     With ``-- --results results/small`` it trains nothing: Table 1, the adaptation gain, the curves and Fig. 7
-    from the committed dataset (plus ``--tracking-uri`` to add a store), and Fig. 6 on plate-slide where its
+    from the committed dataset (plus ``--tracking-uri`` to add a store), and Fig. 6 on each of `TSNE_ENVS` whose
     latents are in the dataset."""
     if "--results" not in session.posargs:
         session.run(PY, "-m", "harness.cli", "study", "paper_table", *session.posargs)
@@ -55,8 +58,8 @@ def paper_table(session: nox.Session) -> None:
     tsne = [a for a in session.posargs if a not in ("--envs",)]
     results = tsne[tsne.index("--results") : tsne.index("--results") + 2]
     out = tsne[tsne.index("--out") : tsne.index("--out") + 2] if "--out" in tsne else []
-    # plate-slide, not the paper's faucet-close: faucet-close's first observation reveals its goal
-    session.run(PY, "-m", "reports", "tsne", *results, *out, "--env", "plate-slide", success_codes=[0, 2])
+    for env in TSNE_ENVS:  # exit 2: no run of that task in the dataset
+        session.run(PY, "-m", "reports", "tsne", *results, *out, "--env", env, success_codes=[0, 2])
 
 
 @nox.session

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from harness.catalog import BUDGETS, METHOD_VARIANTS
-from harness.training.diagnostics import collapse_hint, overestimation_hint, verdict
+from harness.training.diagnostics import collapse_hint, no_success_hint, overestimation_hint, verdict
 
 STUDIES = ("paper_table", "ablation", "tsne")  # harness.studies.study.STUDY_NAMES, without its imports at parse time
 
@@ -467,12 +467,14 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
     """The end-of-run hints (docs/metrics.md, Diagnostics): the last iteration's `verdict`, and from the
-    run's history in the store the learned-then-lost success curve and the runaway critic."""
+    run's history in the store the learned-then-lost success curve, the never-succeeded one and the runaway critic."""
     from harness.store.tracking import metric_history
 
     hints = [verdict(metrics)]
     if "eval/test/success_rate" in metrics:
-        hints.append(collapse_hint(metric_history(uri, run_id, "eval/test/success_rate")))
+        success = metric_history(uri, run_id, "eval/test/success_rate")
+        progress = (metric_history(uri, run_id, f"eval/test/{k}") for k in ("min_obj_to_target", "max_near_object"))
+        hints += [collapse_hint(success), no_success_hint(success, *progress)]
     if "train/q_mean" in metrics:
         hints.append(
             overestimation_hint(*(metric_history(uri, run_id, k) for k in ("train/q_mean", "diag/replay_return")))

@@ -17,6 +17,7 @@ from harness.training.diagnostics import (
     ReplayReturn,
     collapse_hint,
     log_pi_above_uniform,
+    no_success_hint,
     overestimation_hint,
     reduce_episode,
     returns_to_go,
@@ -198,3 +199,24 @@ def test_overestimation_hint_flags_a_critic_that_runs_away_from_the_returns() ->
     # ratios only where G > 1: with G = 0.5 at the last step, the end ratio is the seventh, 5.5 < 2 x 2.9
     assert overestimation_hint(runaway, g[:-1] + [(8_000, 0.5)]) is None
     assert overestimation_hint(runaway[:3], g[:3]) is None  # too short a history
+
+
+def test_no_success_hint_names_the_stage_a_never_successful_run_stopped_at() -> None:
+    zeros = _curve([0.0] * 4)
+    head = "test success 0 at all 4 evaluations"
+    # oracle plate-slide-back at small, seed 0 (03242038b5f25f8f): puck reached, 0.157 -> 0.133 m (0.85 of its start)
+    assert no_success_hint(zeros, _curve([0.157, 0.157, 0.150, 0.133]), _curve([0.0, 1.0, 0.2, 0.0])) == (
+        f"{head}; the gripper reached the object (max_near_object up to 1.00) but the object stayed near its start"
+        " distance from the target: closest 0.133 m (at 45,000 env steps), 0.157 m at the first evaluation"
+    )
+    assert no_success_hint(zeros, _curve([0.2, 0.2, 0.2, 0.2]), _curve([0.0] * 4)) == (
+        f"{head}; the gripper never came near the object (max_near_object 0 at every evaluation)"
+    )
+    # 0.15 -> 0.10 m is 0.67 of the start, under UNMOVED_FRACTION: moved; no near_object where the task has none
+    assert no_success_hint(zeros, _curve([0.15, 0.12, 0.10, 0.11])) == (
+        f"{head}; the object moved toward its target but never within the success radius: closest 0.100 m"
+        " (at 37,500 env steps), 0.150 m at the first evaluation"
+    )
+    assert no_success_hint(zeros) == head  # a task without progress diagnostics
+    assert no_success_hint(_curve([0.0, 0.0, 0.1, 0.0]), _curve([0.2] * 4)) is None  # one success
+    assert no_success_hint(_curve([0.0])) is None  # too short to call

@@ -158,3 +158,40 @@ def overestimation_hint(q: Sequence[tuple[int, float]], g: Sequence[tuple[int, f
         f"mean Q rose from {low:.1f}× the replayed discounted return at {low_step:,} env steps to {end:.1f}× at"
         " the end (critic overestimation)"
     )
+
+
+UNMOVED_FRACTION = 0.8
+"""`no_success_hint` calls the object unmoved while its closest approach to the target stays above this fraction of
+the first evaluation's. Measured at small, b4e4adf, plate-slide-back seed 0: oracle 0.157 → 0.133 m (0.85), PEARL
+0.157 → 0.157; sac, which then succeeded, 0.151 → 0.045 (0.30) after 0.151-0.157 for its first nine evaluations."""
+
+
+def no_success_hint(
+    success: Sequence[tuple[int, float]],
+    obj_to_target: Sequence[tuple[int, float]] = (),
+    near_object: Sequence[tuple[int, float]] = (),
+) -> str | None:
+    """A one-line hint when test success was 0 at every evaluation, saying how far the control got, else None.
+
+    ``success``, ``obj_to_target``, ``near_object``: the run's (env step, value) of ``eval/test/success_rate``,
+    ``eval/test/min_obj_to_target`` and ``eval/test/max_near_object`` (the last two ML1 only, absent where the
+    task does not measure them). With them the hint says which stage failed: the gripper never near the object,
+    the object left near its start (closest approach above `UNMOVED_FRACTION` of the first evaluation's), or
+    moved but never within the success radius. Measured on oracle and PEARL plate-slide-back at small, seed 0
+    (03242038b5f25f8f, b3b518f04966a418): the gripper reached the puck, which stayed where it started.
+    """
+    if len(success) < 2 or any(value > 0 for _, value in success):
+        return None
+    head = f"test success 0 at all {len(success)} evaluations"
+    reached = max((value for _, value in near_object), default=None)
+    if reached == 0:
+        return f"{head}; the gripper never came near the object (max_near_object 0 at every evaluation)"
+    if not obj_to_target:
+        return head
+    start = obj_to_target[0][1]
+    step, closest = min(obj_to_target, key=lambda sv: sv[1])
+    where = f"closest {closest:.3f} m (at {step:,} env steps), {start:.3f} m at the first evaluation"
+    touched = f"the gripper reached the object (max_near_object up to {reached:.2f}) but " if reached else ""
+    if closest > UNMOVED_FRACTION * start:
+        return f"{head}; {touched}the object stayed near its start distance from the target: {where}"
+    return f"{head}; the object moved toward its target but never within the success radius: {where}"

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from harness.catalog import BUDGETS, METHOD_VARIANTS
-from harness.training.diagnostics import collapse_hint, no_success_hint, overestimation_hint, verdict
 
 STUDIES = ("paper_table", "ablation", "tsne")  # harness.studies.study.STUDY_NAMES, without its imports at parse time
 
@@ -466,20 +465,12 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
-    """The end-of-run hints (docs/metrics.md, Diagnostics): the last iteration's `verdict`, and from the
-    run's history in the store the learned-then-lost success curve, the never-succeeded one and the runaway critic."""
+    """The end-of-run hints (`reports.hints.run_hints`, docs/metrics.md, Diagnostics) from the run's last metrics
+    and its history in the store."""
     from harness.store.tracking import metric_history
+    from reports.hints import run_hints
 
-    hints = [verdict(metrics)]
-    if "eval/test/success_rate" in metrics:
-        success = metric_history(uri, run_id, "eval/test/success_rate")
-        progress = (metric_history(uri, run_id, f"eval/test/{k}") for k in ("min_obj_to_target", "max_near_object"))
-        hints += [collapse_hint(success), no_success_hint(success, *progress)]
-    if "train/q_mean" in metrics:
-        hints.append(
-            overestimation_hint(*(metric_history(uri, run_id, k) for k in ("train/q_mean", "diag/replay_return")))
-        )
-    return [hint for hint in hints if hint]
+    return run_hints(metrics, lambda key: metric_history(uri, run_id, key))
 
 
 def _list() -> str:

@@ -1,9 +1,9 @@
 """``docs/results.md`` from the results dataset alone: ``python -m reports page`` (``nox -s results_page``).
 
 Per budget: Table 1 in its blocks, the adaptation gain, the aggregates, the L_CARD ablation where it ran, one
-learning-curve table per task (mean test score over seeds at each evaluation) and the list of runs with their
-config hashes, commits, CPU model and times. Deterministic (bootstraps seeded), so the committed page can be
-checked against what the committed data renders (``tests/test_results_page.py``).
+learning-curve table per task (mean test score over seeds at each evaluation), each run's end-of-run hints and
+the list of runs with their config hashes, commits, CPU model and times. Deterministic (bootstraps seeded), so the
+committed page can be checked against what the committed data renders (``tests/test_results_page.py``).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 import pandas as pd
 
 from reports.collect import metric_key
+from reports.hints import run_hints
 from reports.labels import (
     DEFAULT_INTERVAL,
     PAPER_ENV_ORDER,
@@ -27,6 +28,7 @@ from reports.labels import (
 )
 from reports.pipeline import ablation_markdown, aggregate_markdown, table_blocks
 from reports.render import MISSING, to_markdown
+from reports.results import final_value, history
 from reports.sources import RESULTS_RUN_PREFIX, ResultsSource
 from reports.stats import require_unique_cells
 from reports.tables import build_adaptation_gain, build_table1
@@ -103,6 +105,28 @@ def run_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def hint_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
+    """Each run's end-of-run hints (`reports.hints.run_hints`), read from the evaluations its record holds."""
+    lines = ["| task | method | seed | hint |", "|---|---|---:|---|"]
+    order = {env: i for i, env in enumerate(ordered(runs["env"], PAPER_ENV_ORDER))}
+    for run in sorted(runs.to_dict("records"), key=lambda r: (order[r["env"]], r["method"], r["variant"], r["seed"])):
+        record = records[run["run_id"]]
+        last = {key: final_value(record, key) for key in record["evaluations"]["metrics"]}
+        for hint in run_hints(last, lambda key, record=record: history(record, key)):
+            who = f"{env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']}"
+            lines.append(f"| {who} | {hint} |")
+    if len(lines) == 2:
+        return "No run gets a hint.\n"
+    return "\n".join(lines) + "\n\n" + HINTS_CAPTION
+
+
+HINTS_CAPTION = (
+    "The one-line hints `harness run` prints at the end of a run (docs/metrics.md, Diagnostics), computed here"
+    " from each record's evaluations: its curves at the evaluation steps only, so a hint that `harness run` read"
+    " from every iteration can differ.\n"
+)
+
+
 def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -> str:
     require_unique_cells(runs)
     n_runs, n_cells = len(runs), runs.groupby(["method", "variant", "env"]).ngroups
@@ -125,7 +149,7 @@ def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -
     parts.append("### Learning curves")
     for env in ordered(runs["env"], PAPER_ENV_ORDER):
         parts += [f"#### {env_label(env)}", curve_table(records, runs, env)]
-    parts += ["### Runs", run_table(records, runs)]
+    parts += ["### Hints", hint_table(records, runs), "### Runs", run_table(records, runs)]
     return "\n\n".join(part.strip("\n") for part in parts) + "\n"
 
 

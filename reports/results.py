@@ -347,6 +347,13 @@ def load_records(roots: Iterable[Path]) -> list[tuple[Path, dict[str, Any]]]:
     return found
 
 
+def history(record: Mapping[str, Any], key: str) -> list[tuple[int, float]]:
+    """The (env step, value) evaluations of ``key`` in a record, in step order (empty where it was not kept)."""
+    columns = record["evaluations"]
+    values = columns["metrics"].get(key, [])
+    return [(int(step), float(v)) for step, v in zip(columns["env_steps"], values, strict=False) if v is not None]
+
+
 def final_value(record: Mapping[str, Any], key: str) -> float:
     """The value of ``key`` at the last evaluation that logged it (what MLflow shows as the run's metric), else NaN."""
     values = record["evaluations"]["metrics"].get(key, [])

@@ -13,19 +13,11 @@ from harness.config.run_config import resolve
 from harness.store.tracking import metric_history, open_experiment
 from harness.suites import make_suite
 from harness.training.collect import rollout
-from harness.training.diagnostics import (
-    ReplayReturn,
-    collapse_hint,
-    log_pi_above_uniform,
-    no_success_hint,
-    overestimation_hint,
-    reduce_episode,
-    returns_to_go,
-    verdict,
-)
+from harness.training.diagnostics import ReplayReturn, log_pi_above_uniform, reduce_episode, returns_to_go
 from harness.training.protocol import eval_metrics, evaluate
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import Belief
+from reports.hints import collapse_hint, no_success_hint, overestimation_hint, run_hints, verdict
 
 
 def test_returns_to_go_restart_at_each_episode() -> None:
@@ -209,6 +201,11 @@ def test_no_success_hint_names_the_stage_a_never_successful_run_stopped_at() -> 
         f"{head}; the gripper reached the object (max_near_object up to 1.00) but the object stayed near its start"
         " distance from the target: closest 0.133 m (at 45,000 env steps), 0.157 m at the first evaluation"
     )
+    # PEARL plate-slide-back (b3b518f04966a418): the puck never moved at all
+    assert no_success_hint(zeros, _curve([0.157, 0.1565, 0.157, 0.157]), _curve([0.0, 0.9, 1.0, 0.0])) == (
+        f"{head}; the gripper reached the object (max_near_object up to 1.00) but the object stayed near its start"
+        " distance from the target: never closer than the first evaluation's 0.157 m"
+    )
     assert no_success_hint(zeros, _curve([0.2, 0.2, 0.2, 0.2]), _curve([0.0] * 4)) == (
         f"{head}; the gripper never came near the object (max_near_object 0 at every evaluation)"
     )
@@ -220,3 +217,23 @@ def test_no_success_hint_names_the_stage_a_never_successful_run_stopped_at() -> 
     assert no_success_hint(zeros) == head  # a task without progress diagnostics
     assert no_success_hint(_curve([0.0, 0.0, 0.1, 0.0]), _curve([0.2] * 4)) is None  # one success
     assert no_success_hint(_curve([0.0])) is None  # too short to call
+
+
+def test_run_hints_applies_each_hint_to_the_metrics_the_run_logged() -> None:
+    histories = {
+        "eval/test/success_rate": _curve([0.0, 0.6, 0.0, 0.0]),
+        "train/q_mean": _steps([250.0, 280.0, 290.0, 300.0, 290.0, 400.0, 550.0, 650.0]),
+        "diag/replay_return": _steps([100.0] * 8),
+    }
+    last = {"eval/test/success_rate": 0.0, "train/q_mean": 650.0, "diag/replay_return": 100.0}
+    hints = run_hints(last, lambda key: histories.get(key, []))
+    assert [h.split(" ")[:3] for h in hints] == [["test", "success", "fell"], ["mean", "Q", "rose"]]
+    never = {"eval/test/success_rate": _curve([0.0] * 3)}
+    assert run_hints({"eval/test/success_rate": 0.0}, lambda key: never.get(key, [])) == [
+        "test success 0 at all 3 evaluations"
+    ]
+    # no success metric logged (MuJoCo): the success hints are not asked for, whatever the history says
+    assert run_hints({"train/q_mean": 300.0}, lambda key: never.get(key, [])) == []
+    assert run_hints({"diag/log_pi_above_uniform": 0.05}, lambda key: []) == [
+        "policy still near-uniform (mean log π +0.05 nats from the uniform policy's)"
+    ]

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from reports.cli import main
-from reports.page import render_page
+from reports.page import hint_table, render_page
+from reports.sources import ResultsSource
 
 ROOT = Path(__file__).parents[1]
 FIXTURES = Path(__file__).parent / "fixtures" / "results"
@@ -36,3 +38,21 @@ def test_the_readmes_dataset_command_renders_the_published_table(tmp_path: Path,
     monkeypatch.chdir(ROOT)
     assert main([*argv, "--out", str(tmp_path), "--reps", "100"]) == 0
     assert "SAC (memoryless)" in (tmp_path / "table1.md").read_text(encoding="utf-8")
+
+
+def test_the_hint_table_reads_each_runs_hints_from_its_record(tmp_path: Path) -> None:
+    # PEARL plate-slide-back at small, seed 0 (b3b518f04966a418): success 0 at all 14 evaluations, puck unmoved
+    record = json.loads((ROOT / "results/small/plate-slide-back/pearl/seed0.json").read_text(encoding="utf-8"))
+    folder = tmp_path / "results" / "small" / "plate-slide-back" / "pearl"
+    folder.mkdir(parents=True)
+    (folder / "seed0.json").write_text(json.dumps(record), encoding="utf-8")
+    source = ResultsSource((tmp_path / "results",))
+    assert hint_table(source.records(), source.runs()).splitlines()[2] == (
+        "| Plate-Slide-Back | PEARL | 0 | test success 0 at all 14 evaluations; the gripper reached the object"
+        " (max_near_object up to 1.00) but the object stayed near its start distance from the target: never closer"
+        " than the first evaluation's 0.157 m |"
+    )
+    record["evaluations"]["metrics"]["eval/test/success_rate"][5] = 0.1  # one success: no hint left
+    (folder / "seed0.json").write_text(json.dumps(record), encoding="utf-8")
+    source = ResultsSource((tmp_path / "results",))
+    assert hint_table(source.records(), source.runs()) == "No run gets a hint.\n"

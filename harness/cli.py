@@ -468,7 +468,7 @@ def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
     """The end-of-run hints (`reports.hints.run_hints`, docs/metrics.md, Diagnostics) from the run's last metrics
     and its history in the store."""
     from harness.store.tracking import metric_history
-    from reports.hints import run_hints
+    from harness.studies.report import run_hints
 
     return run_hints(metrics, lambda key: metric_history(uri, run_id, key))
 

@@ -1,6 +1,7 @@
-"""The one place `harness` calls `reports`: a study's tables and figures, Fig. 6 from its latents, and the
-published results record `harness reproduce` reruns. Each import stays inside its function, so the CLI and the
-training path never load pandas or matplotlib (tests/test_layers.py pins that this is the only such module)."""
+"""The one place `harness` calls `reports`: a study's tables and figures, Fig. 6 from its latents, the
+published results record `harness reproduce` reruns, and the hints `harness run` prints at the end. Each import
+stays inside its function, so the CLI and the training path never load pandas or matplotlib (tests/test_layers.py
+pins that this is the only such module)."""
 
 from __future__ import annotations
 
@@ -56,3 +57,11 @@ def read_record(path: Path) -> dict[str, Any]:
     from reports.results import read_record as read
 
     return read(path)
+
+
+def run_hints(metrics: Mapping[str, float], history: Any) -> list[str]:
+    """The end-of-run hints (`reports.hints.run_hints`): ``metrics`` the run's last values, ``history(key)`` a
+    metric's (env step, value) history."""
+    from reports.hints import run_hints as hints
+
+    return hints(metrics, history)

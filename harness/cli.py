@@ -145,11 +145,12 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     p.add_argument("--version", action=_Version, help="print the package version and git commit, then exit")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{run,tune,study,list,envs,reproduce}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,tune,study,list,envs,reproduce,embed}")
     _add_run_parser(sub, texts)
     _add_tune_parser(sub, texts)
     _add_study_parser(sub, texts)
     _add_reproduce_parser(sub)
+    _add_embed_parser(sub)
     _add_list_parsers(sub)
     return p
 
@@ -402,9 +403,42 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 1 if verdict == DIFFERENT else 0
 
 
+def _add_embed_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "embed",
+        help="add Fig. 6's latents (several trials per test task) to a results file, from the run's store",
+        description="Embed the finished run a results file records again from its checkpoint, several trials"
+        " per test task, as the tsne study does; log latents_tsne.npz to the run in its store and rewrite the"
+        " file's latents_tsne field. Every other field must match the store's run, else nothing is written."
+        " Exit 0 when written, 2 on bad input.",
+        epilog="examples:\n  harness embed results/small/plate-slide/pearl/seed0.json --tracking-uri"
+        " sqlite:///mlflow.db --trials 5",
+        formatter_class=_Formatter,
+    )
+    p.add_argument("file", type=Path, help="a results file (results/<budget>/<env>/<method>/seed<k>.json)")
+    p.add_argument("--tracking-uri", required=True, help="the MLflow store the run was tracked in")
+    p.add_argument("--trials", type=int, help="latents per task (default: the tsne study's for the budget)")
+    p.add_argument("--tasks", type=int, default=10, help="how many test tasks, the first ones")
+
+
+def _embed(args: argparse.Namespace) -> int:
+    from harness.studies.embed import EmbedRequest, embed_record
+
+    for name, value in (("--trials", args.trials), ("--tasks", args.tasks)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be at least 1, got {value}")
+    record = embed_record(EmbedRequest(args.file, args.tracking_uri, args.trials, args.tasks))
+    field = record["latents_tsne"]
+    print(f"{args.file}: latents_tsne of {field['trials']} trials × {field['tasks']} test tasks from run"
+          f" {record['source']['run_id']}")  # fmt: skip
+    return 0
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "reproduce":
         return _reproduce(args)
+    if args.command == "embed":
+        return _embed(args)
     if args.command == "list":
         print(_list())
         return 0

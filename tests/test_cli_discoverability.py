@@ -83,7 +83,7 @@ def _flags(parser: argparse.ArgumentParser) -> list[argparse.Action]:
 def test_every_flag_has_help_and_shows_its_default_and_every_subcommand_has_examples() -> None:
     parser = cli._parser()
     subs = _subparsers(parser)
-    assert set(subs) == {"run", "tune", "study", "list", "envs", "reproduce"}
+    assert set(subs) == {"run", "tune", "study", "list", "envs", "reproduce", "embed"}
     for name, sub in [("harness", parser), *subs.items()]:
         text = sub.format_help()
         assert "examples:" in (sub.epilog or ""), f"{name} has no examples epilog"

@@ -65,3 +65,21 @@ def run_hints(metrics: Mapping[str, float], history: Any) -> list[str]:
     from reports.hints import run_hints as hints
 
     return hints(metrics, history)
+
+
+def store_record(uri: str, run_id: str) -> dict[str, Any]:
+    """The results record of one finished run in the store at ``uri`` (`reports.exchange.record_from_run`)."""
+    from harness.store import tracking
+    from reports.exchange import record_from_run
+
+    client = tracking.client(uri)
+    run = tracking.call_store(uri, client.get_run, run_id)
+    experiment = tracking.call_store(uri, client.get_experiment, run.info.experiment_id).name
+    return record_from_run(client, run, experiment)
+
+
+def write_record(path: Path, record: Mapping[str, Any]) -> None:
+    """Write one results file as `reports export` writes it (`reports.results.dumps`)."""
+    from reports.results import dumps
+
+    path.write_text(dumps(record), encoding="utf-8")

@@ -39,7 +39,7 @@ def trials_for(request: EmbedRequest, budget: str) -> int:
 
 def other_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """The top-level fields, other than `CHANGED_FIELD`, in which two records differ (compared as written)."""
-    new = json.loads(json.dumps(new))  # tuples and numpy scalars as the file holds them
+    new = json.loads(json.dumps(new))  # tuples as the lists the file holds
     return sorted(k for k in set(old) | set(new) if k != CHANGED_FIELD and old.get(k) != new.get(k))
 
 

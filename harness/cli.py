@@ -354,17 +354,25 @@ def main(argv: list[str] | None = None) -> int:
             os.environ[SOURCE_ENV] = before
 
 
-def _add_reproduce_parser(sub: Any) -> None:
+def _add_file_parser(sub: Any, name: str, help_text: str, description: str, example: str) -> argparse.ArgumentParser:
+    """A subcommand whose first argument is one results file."""
     p = sub.add_parser(
-        "reproduce",
-        help="rerun a results file's exact config and compare it with the reference, evaluation by evaluation",
-        description="Rerun the run a results file records (the file is the only input) for its first N evaluations,"
-        " in memory, and print per evaluation and metric the reference value, the rerun's and their difference."
-        " Exit 0 when identical or within the stated tolerance, 1 when different, 2 on bad input.",
-        epilog="examples:\n  harness reproduce results/small/reach/sac/seed0.json --evals 1",
-        formatter_class=_Formatter,
+        name, help=help_text, description=description, epilog=f"examples:\n  {example}", formatter_class=_Formatter
     )
     p.add_argument("file", type=Path, help="a results file (results/<budget>/<env>/<method>/seed<k>.json)")
+    return p
+
+
+def _add_reproduce_parser(sub: Any) -> None:
+    p = _add_file_parser(
+        sub,
+        "reproduce",
+        "rerun a results file's exact config and compare it with the reference, evaluation by evaluation",
+        "Rerun the run a results file records (the file is the only input) for its first N evaluations,"
+        " in memory, and print per evaluation and metric the reference value, the rerun's and their difference."
+        " Exit 0 when identical or within the stated tolerance, 1 when different, 2 on bad input.",
+        "harness reproduce results/small/reach/sac/seed0.json --evals 1",
+    )
     p.add_argument("--evals", type=int, default=1, help="how many of the reference's evaluations to rerun")
     p.add_argument("--device", default="cpu", help="cpu, auto, cuda or cuda:N")
 
@@ -404,18 +412,16 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_embed_parser(sub: Any) -> None:
-    p = sub.add_parser(
+    p = _add_file_parser(
+        sub,
         "embed",
-        help="add Fig. 6's latents (several trials per test task) to a results file, from the run's store",
-        description="Embed the finished run a results file records again from its checkpoint, several trials"
-        " per test task, as the tsne study does; log latents_tsne.npz to the run in its store and rewrite the"
-        " file's latents_tsne field. Every other field must match the store's run, else nothing is written."
+        "add Fig. 6's latents (several trials per test task) to a results file, from the run's store",
+        "Embed the finished run a results file records again from its checkpoint, several trials per test task,"
+        " as the tsne study does; log latents_tsne.npz to the run in its store and rewrite the file's"
+        " latents_tsne field. Every other field must match the store's run, else nothing is written."
         " Exit 0 when written, 2 on bad input.",
-        epilog="examples:\n  harness embed results/small/plate-slide/pearl/seed0.json --tracking-uri"
-        " sqlite:///mlflow.db --trials 5",
-        formatter_class=_Formatter,
+        "harness embed results/small/plate-slide/pearl/seed0.json --tracking-uri sqlite:///mlflow.db --trials 5",
     )
-    p.add_argument("file", type=Path, help="a results file (results/<budget>/<env>/<method>/seed<k>.json)")
     p.add_argument("--tracking-uri", required=True, help="the MLflow store the run was tracked in")
     p.add_argument("--trials", type=int, help="latents per task (default: the tsne study's for the budget)")
     p.add_argument("--tasks", type=int, default=10, help="how many test tasks, the first ones")

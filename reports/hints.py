@@ -19,18 +19,21 @@ def verdict(metrics: Mapping[str, float]) -> str | None:
     """A one-line hint when the last iteration's diagnostics look stuck, else None.
 
     Near-uniform: mean log π within 0.2 nats of the uniform policy's (`log_pi_above_uniform`).
-    Q far from returns: mean Q above 10 max(|G|, 1) or, for G > 1, below G / 10 (G the replay
-    return). Only gross gaps are flagged: Q legitimately exceeds G, since the critic bootstraps
-    through time-limit truncation (at γ 0.99 and 150 steps that alone is ≈ 2×), values the
-    current policy rather than the older ones that collected the data, and holds the entropy
-    bonus; measured on handle-press at small, Q ≈ 3–4 G while the policy improved.
+    Q far from returns: for G > 1 (G the replay return), mean Q above 10 G or below G / 10. Only gross
+    gaps are flagged: Q legitimately exceeds G, since the critic bootstraps through time-limit
+    truncation (at γ 0.99 and 150 steps that alone is ≈ 2×), values the current policy rather than
+    the older ones that collected the data, and holds the entropy bonus; measured on handle-press at
+    small, Q ≈ 3–4 G while the policy improved. Where G ≤ 1 nothing is judged: a buffer that holds
+    episodes run on the prior belief sits near or below 0 on a direction task while Q values the
+    inferred direction (half-cheetah-dir at small, b4e4adf: MetaCARD Q 738 vs G −61, PEARL 515 vs −24,
+    both learning, test return 522 and 451).
     """
     hints = []
     gap = metrics.get("diag/log_pi_above_uniform")
     if gap is not None and abs(gap) < 0.2:
         hints.append(f"policy still near-uniform (mean log π {gap:+.2f} nats from the uniform policy's)")
     q, g = metrics.get("train/q_mean"), metrics.get("diag/replay_return")
-    if q is not None and g is not None and np.isfinite(g) and (q > 10 * max(abs(g), 1.0) or (g > 1 and q < g / 10)):
+    if q is not None and g is not None and np.isfinite(g) and g > 1 and (q > 10 * g or q < g / 10):
         hints.append(f"Q far from returns (mean Q {q:.1f} vs replayed discounted return {g:.1f})")
     return "; ".join(hints) if hints else None
 

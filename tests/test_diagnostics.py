@@ -57,6 +57,9 @@ def test_episode_reductions_and_verdict() -> None:
     assert "Q far" in verdict({"train/q_mean": 5.0, "diag/replay_return": 100.0})  # Q stuck at its start
     # Q ≈ 4 G is what a learning critic shows on truncated returns (handle-press, small): no hint
     assert verdict({"diag/log_pi_above_uniform": 8.0, "train/q_mean": 460.0, "diag/replay_return": 119.0}) is None
+    # MetaCARD half-cheetah-dir at small (deebadfe4347648b), learning: prior-belief episodes keep G below 0
+    assert verdict({"diag/log_pi_above_uniform": 3.0, "train/q_mean": 738.5, "diag/replay_return": -61.0}) is None
+    assert "Q far" in verdict({"train/q_mean": 1001.0, "diag/replay_return": 100.0})  # just over 10 G
 
 
 def _curve(values: list[float], every: int = 7_500) -> list[tuple[int, float]]:

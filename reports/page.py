@@ -85,13 +85,18 @@ def _minutes(seconds: float | None) -> str:
     return MISSING if seconds is None else f"{seconds / 60:.1f}"
 
 
+def _in_page_order(runs: pd.DataFrame) -> list[dict]:
+    """The runs as records, by task in the paper's order, then method, variant and seed."""
+    order = {env: i for i, env in enumerate(ordered(runs["env"], PAPER_ENV_ORDER))}
+    return sorted(runs.to_dict("records"), key=lambda r: (order[r["env"]], r["method"], r["variant"], r["seed"]))
+
+
 def run_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
     lines = [
         "| task | method | seed | config hash | commit | CPU | wall min | CPU min | final test | file |",
         "|---|---|---:|---|---|---|---:|---:|---:|---|",
     ]
-    order = {env: i for i, env in enumerate(ordered(runs["env"], PAPER_ENV_ORDER))}
-    for run in sorted(runs.to_dict("records"), key=lambda r: (order[r["env"]], r["method"], r["variant"], r["seed"])):
+    for run in _in_page_order(runs):
         record = records[run["run_id"]]
         spec = score_spec(run["suite"])
         final = run[metric_key("test", spec.metric)] * spec.scale
@@ -108,12 +113,11 @@ def run_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
 def hint_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
     """Each run's end-of-run hints (`reports.hints.run_hints`), read from the evaluations its record holds."""
     lines = ["| task | method | seed | hint |", "|---|---|---:|---|"]
-    order = {env: i for i, env in enumerate(ordered(runs["env"], PAPER_ENV_ORDER))}
-    for run in sorted(runs.to_dict("records"), key=lambda r: (order[r["env"]], r["method"], r["variant"], r["seed"])):
+    for run in _in_page_order(runs):
         record = records[run["run_id"]]
         last = {key: final_value(record, key) for key in record["evaluations"]["metrics"]}
+        who = f"{env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']}"
         for hint in run_hints(last, lambda key, record=record: history(record, key)):
-            who = f"{env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']}"
             lines.append(f"| {who} | {hint} |")
     if len(lines) == 2:
         return "No run gets a hint.\n"

@@ -51,7 +51,7 @@ def finished_run(uri: str, run_id: str, file: Path) -> None:
     from harness.store import tracking
 
     tracking.check_uri(uri)
-    if not tracking.is_server(uri) and uri.lower().startswith("sqlite") and not tracking.sqlite_path(uri).exists():
+    if uri.lower().startswith("sqlite") and not tracking.sqlite_path(uri).exists():
         raise ValueError(f"no store at {uri}: give the store run {run_id} of {file} ran in")
     try:
         status = tracking.call_store(uri, tracking.client(uri).get_run, run_id).info.status

@@ -191,6 +191,7 @@ def _add_run_parser(sub: Any, texts: dict[str, str]) -> None:
     _add_set(r, "override a config value, e.g. algo.encoder.kl_weight=0.5 or schedule.num_iterations=10")
     _add_store(r, "metacard-bench")
     r.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"), help="checkpoints and run locks")
+    _add_results(r, "the run ends (or is found finished)")
     r.add_argument("--threads", type=int, default=1, help="torch threads for this run")
     _add_device(r, "this run")
     r.add_argument(
@@ -249,6 +250,18 @@ def _add_device(p: argparse.ArgumentParser, what: str) -> None:
         default="fp32",
         choices=("fp32", "bf16"),  # metacard.core.device.PRECISIONS, without importing torch at parse time
         help="bf16: autocast of the SAC-family updates (fp32 master weights); part of the config hash",
+    )
+
+
+def _add_results(p: argparse.ArgumentParser, when: str) -> None:
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help=f"when {when}, write its results file into the dataset at DIR"
+        " (DIR/<budget>/<env>/<method>/seed<k>.json, as python -m reports export --out DIR); a file holding"
+        " other values is left as it is, with an error (docs/results-data.md) (default: none)",
     )
 
 
@@ -485,6 +498,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(config_document(cfg) if args.print_config else _dry_run(cfg))
         return 0
     opts = RunOptions(uri, args.experiment, args.checkpoint_dir, args.fresh, _progress(args), device=args.device)
+    rc = 0
     for cfg, out in zip(cfgs, run_seeds(cfgs, opts), strict=True):
         prefix = "" if len(cfgs) == 1 else f"seed {cfg.seed}: "
         if out.status == "reused":
@@ -492,16 +506,37 @@ def _dispatch(args: argparse.Namespace) -> int:
                 f"{prefix}already finished: MLflow run {out.run_id} (same config hash {cfg.config_hash});"
                 " --fresh reruns it"
             )
-            continue
-        summary = {k: v for k, v in out.metrics.items() if k.startswith("eval/") and "episode" not in k}
-        print(f"{prefix}finished: MLflow run {out.run_id} in {opts.tracking_uri}")
-        for k, v in sorted(summary.items()):
-            print(f"  {k} = {v:.4f}")
-        for hint in _hints(opts.tracking_uri, out.run_id, out.metrics):
-            smoke = cfg.budget == "smoke"
-            expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
-            print(f"{prefix}hint: {hint} (docs/metrics.md, Diagnostics{expected})")
-    return 0
+        else:
+            _print_finished(prefix, cfg, out, opts.tracking_uri)
+        if args.results is not None and not _publish(prefix, opts.tracking_uri, out.run_id, args.results):
+            rc = 2
+    return rc
+
+
+def _print_finished(prefix: str, cfg: Any, out: Any, uri: str) -> None:
+    """A finished run's last evaluation metrics and its end-of-run hints."""
+    summary = {k: v for k, v in out.metrics.items() if k.startswith("eval/") and "episode" not in k}
+    print(f"{prefix}finished: MLflow run {out.run_id} in {uri}")
+    for k, v in sorted(summary.items()):
+        print(f"  {k} = {v:.4f}")
+    for hint in _hints(uri, out.run_id, out.metrics):
+        smoke = cfg.budget == "smoke"
+        expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
+        print(f"{prefix}hint: {hint} (docs/metrics.md, Diagnostics{expected})")
+
+
+def _publish(prefix: str, uri: str, run_id: str, root: Path) -> bool:
+    """Export the finished run into the results dataset at ``root``; False (after one line on stderr) where the
+    file there holds other values, which stays as it was."""
+    from harness.studies.report import publish_run
+
+    try:
+        path, status = publish_run(uri, run_id, root)
+    except ValueError as exc:
+        print(f"harness: error: {prefix}results: {exc} (the run is kept in the store)", file=sys.stderr)
+        return False
+    print(f"{prefix}results: {status} {path}")
+    return True
 
 
 def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
@@ -642,6 +677,7 @@ def _add_study_parser(sub: Any, texts: dict[str, str]) -> None:
     _add_store(s, None, "MLflow experiment (default: paper-table-ml1, paper-table-mujoco or ablation)")
     s.add_argument("--checkpoint-dir", type=Path, default=Path("checkpoints"), help="checkpoints and run locks")
     s.add_argument("--out", type=Path, default=None, help="rendered files (default: reports/out/<study>)")
+    _add_results(s, "a cell ends (or is found finished)")
     _add_set(s, "override for every cell")
     s.add_argument("--fresh", action="store_true", help="retrain every cell even if an identical run finished")
     s.add_argument(
@@ -685,6 +721,7 @@ def _study(args: argparse.Namespace) -> int:
         device=args.device,
         precision=args.precision,
         batch_seeds=args.batch_seeds,
+        results_dir=args.results,
     )
     try:
         result = run_study(args.study, opts)

@@ -124,25 +124,46 @@ def export_runs(
         for run, experiment in runs:  # sorted by end time: a later run of one config replaces the earlier
             record = record_from_run(client, run, experiment)
             latest[record["config_hash"]] = record
-    planned = []
-    for record in latest.values():
-        path = out / record_path(record)
-        text = dumps(record)
-        status = "written"
-        if path.exists():
-            old = path.read_text(encoding="utf-8")
-            if old == text:
-                status = "unchanged"
-            elif not force:
-                held = _held_hash(path)
-                what = "its config" if held == record["config_hash"] else f"config {held}"
-                raise ResultsError(
-                    f"{path} already holds {what} with other values than run {record['source']['run_id']}"
-                    f" (config {record['config_hash']}); nothing was written; --force replaces it"
-                )
-            else:
-                status = "replaced"
-        planned.append((path, text, status))
+    planned = [_planned_file(out, record, force) for record in latest.values()]
+    return _write_planned(planned)
+
+
+def export_run(tracking_uri: str, run_id: str, out: Path, force: bool = False) -> Exported:
+    """Write one FINISHED run of the store into the dataset at ``out``, as `export_runs` would (the same file, the
+    same refusals): `harness run --results` and `harness study --results` publish each run the minute it ends."""
+    client = connect(tracking_uri)
+    with _tracking_errors(tracking_uri):
+        run = client.get_run(run_id)
+        if run.info.status != "FINISHED":
+            raise ResultsError(f"run {run_id} is {run.info.status}, not FINISHED: nothing was written")
+        experiment = client.get_experiment(run.info.experiment_id).name
+        record = record_from_run(client, run, experiment)
+    again = f"python -m reports export --tracking-uri {tracking_uri} --out {out} --force"
+    return _write_planned([_planned_file(out, record, force, again)])[0]
+
+
+def _planned_file(
+    out: Path, record: dict[str, Any], force: bool, replace_with: str = "--force"
+) -> tuple[Path, str, str]:
+    """(path, text, status) of ``record`` in the dataset at ``out``; raises `ResultsError` where the path holds
+    other values and not ``force`` (the message names ``replace_with``, the command that would replace it)."""
+    path = out / record_path(record)
+    text = dumps(record)
+    if not path.exists():
+        return path, text, "written"
+    if path.read_text(encoding="utf-8") == text:
+        return path, text, "unchanged"
+    if not force:
+        held = _held_hash(path)
+        what = "its config" if held == record["config_hash"] else f"config {held}"
+        raise ResultsError(
+            f"{path} already holds {what} with other values than run {record['source']['run_id']}"
+            f" (config {record['config_hash']}); nothing was written; {replace_with} replaces it"
+        )
+    return path, text, "replaced"
+
+
+def _write_planned(planned: list[tuple[Path, str, str]]) -> list[Exported]:
     for path, text, status in planned:
         if status != "unchanged":
             path.parent.mkdir(parents=True, exist_ok=True)

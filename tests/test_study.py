@@ -28,6 +28,7 @@ from harness.studies.executors import CellResult, DaskExecutor, Outcome, group_n
 from harness.studies.grid import expand
 from harness.studies.study import StudyOptions, StudyResult, paper_table, tsne
 from reports.collect import load_runs
+from reports.exchange import export_runs
 
 OVERRIDES = {"schedule.num_iterations": 2, "schedule.num_train_steps_per_itr": 5}
 METHODS, ENVS, SEEDS = ("pearl", "metacard"), ("point-robot",), (0, 1)
@@ -44,6 +45,8 @@ class Scenario:
     second_stdout: str
     runs_after_first: set[str]
     runs_after_second: set[str]
+    results: Path
+    """The second render's ``--results`` dataset; it held a file of another config at pearl s1's path before."""
 
 
 class Interrupt(Exception):
@@ -112,12 +115,23 @@ def _build_scenario(root: Path, template: Path) -> Scenario:
     sets = [a for key, value in OVERRIDES.items() for a in ("--set", f"{key}={value}")]
     argv = ["study", "paper_table", "--methods", *METHODS, "--envs", *ENVS, "--seeds", *map(str, SEEDS)]
     argv += ["--workers", "2", "--tracking-uri", uri, "--experiment", EXPERIMENT, "--checkpoint-dir", str(ckpt)]
-    argv += ["--out", str(root / "out"), *sets]
+    argv += ["--out", str(root / "out"), *sets, "--results", str(root / "results")]
+    held = root / "results" / "smoke" / "point-robot" / "pearl" / "seed1.json"
+    held.parent.mkdir(parents=True)
+    held.write_text('{"config_hash": "0123456789abcdef"}\n', encoding="utf-8")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         second_rc = main(argv)
     return Scenario(
-        uri, opts, interrupted.info.run_id, first, second_rc, buf.getvalue(), runs_after_first, _all_runs(uri)
+        uri,
+        opts,
+        interrupted.info.run_id,
+        first,
+        second_rc,
+        buf.getvalue(),
+        runs_after_first,
+        _all_runs(uri),
+        root / "results",
     )
 
 
@@ -178,6 +192,24 @@ def test_rerun_reuses_finished_cells_and_adds_no_mlflow_run(scenario: Scenario) 
     assert "| PEARL |" in out  # the table is rendered although a cell failed ...
     assert scenario.second_rc == 1  # ... and the exit code says a cell failed
     assert scenario.runs_after_second == scenario.runs_after_first
+
+
+def test_results_holds_each_finished_cell_as_reports_export_writes_it_and_keeps_a_file_of_other_values(
+    scenario: Scenario, tmp_path: Path
+) -> None:
+    exported = {e.path.relative_to(tmp_path): e.path.read_text() for e in export_runs(scenario.uri, tmp_path)}
+    written = {p.relative_to(scenario.results): p.read_text() for p in scenario.results.rglob("*.json")}
+    held = Path("smoke", "point-robot", "pearl", "seed1.json")
+    assert written.pop(held) == '{"config_hash": "0123456789abcdef"}\n'  # left as it was
+    # the failed cell (metacard s1) has no file; the two reused cells have the bytes `reports export` writes
+    assert set(written) == {Path("smoke", "point-robot", m, "seed0.json") for m in METHODS}
+    assert all(written[p] == exported[p] for p in written)
+    out = scenario.second_stdout
+    assert f"results in {scenario.results}: 2 written, 0 unchanged" in out
+    assert (
+        f"results error: pearl point-robot s1: {scenario.results / held} already holds config 0123456789abcdef"
+        " with other values than run" in out
+    )
 
 
 def test_dask_cluster_runs_a_grid_into_one_store(mlflow_uri: str, tmp_path: Path) -> None:

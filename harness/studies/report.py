@@ -1,5 +1,6 @@
 """The one place `harness` calls `reports`: a study's tables and figures, Fig. 6 from its latents, the
-published results record `harness reproduce` reruns, and the hints `harness run` prints at the end. Each import
+published results record `harness reproduce` reruns, the hints `harness run` prints at the end, and the export of
+each finished run into the results dataset (``--results``). Each import
 stays inside its function, so the CLI and the training path never load pandas or matplotlib (tests/test_layers.py
 pins that this is the only such module)."""
 
@@ -83,3 +84,16 @@ def write_record(path: Path, record: Mapping[str, Any]) -> None:
     from reports.results import dumps
 
     path.write_text(dumps(record), encoding="utf-8")
+
+
+def publish_run(uri: str, run_id: str, root: Path) -> tuple[Path, str]:
+    """Export one finished run into the results dataset at ``root`` (`reports.exchange.export_run`): its file's
+    path and "written", "unchanged" or "replaced". Raises ``ValueError`` (reports' ResultsError), one line, where
+    the file holds other values: the run stays in the store, and nothing is written."""
+    import os
+
+    from reports.exchange import export_run
+
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per artifact read otherwise
+    done = export_run(uri, run_id, root)
+    return done.path, done.status

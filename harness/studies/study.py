@@ -22,7 +22,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from tempfile import TemporaryDirectory
@@ -103,6 +103,9 @@ class StudyOptions:
     batch_seeds: bool | None = None
     """Train the seeds of each cell together in one job, as one batched agent
     (`harness.studies.executors.run_grid`); None: on when the study's device is a CUDA device."""
+    results_dir: Path | None = None
+    """Export each cell's run into this results dataset the moment it ends (or is reused), as ``harness run
+    --results``; None: export nothing."""
 
     def trials_per_task(self) -> int:
         """``tsne_trials`` with its default for the budget resolved."""
@@ -128,6 +131,7 @@ class Plan:
     variants: tuple[str, ...]
     experiment: str
     out_dir: Path
+    results_dir: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -143,13 +147,18 @@ class StudyResult:
     embed_failures: list[Outcome] = field(default_factory=list)
     separation: dict[str, dict[str, float]] = field(default_factory=dict)
     """tsne: panel title -> {"silhouette", "probe_accuracy"}."""
+    published: list[tuple[Path, str]] = field(default_factory=list)
+    """``results_dir``: (file, "written" / "unchanged" / "replaced") per exported cell, in the order they ended."""
+    publish_errors: list[str] = field(default_factory=list)
+    """``results_dir``: one line per cell whose file held other values (left as it was)."""
 
     def count(self, *statuses: str) -> int:
         return sum(c.status in statuses for c in self.cells)
 
     @property
     def ok(self) -> bool:
-        return not self.count("failed") and not self.render_errors and not self.embed_failures
+        problems = (self.render_errors, self.embed_failures, self.publish_errors)
+        return not self.count("failed") and not any(problems)
 
 
 def make_plan(study: str, opts: StudyOptions) -> Plan:
@@ -181,6 +190,7 @@ def make_plan(study: str, opts: StudyOptions) -> Plan:
         tuple(opts.variants or variants),
         opts.experiment or experiment,
         opts.out_dir or REPORT_DIR / out_name,
+        opts.results_dir,
     )
 
 
@@ -217,7 +227,8 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
         uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False, device=opts.device
     )
     progress = print_progress(len(cells)) if opts.progress else None
-    results = run_grid(cells, run_opts, executor, progress, batch_seeds=batched)
+    publisher = Publisher(uri, plan.results_dir, progress)
+    results = run_grid(cells, run_opts, executor, publisher, batch_seeds=batched)
 
     files, errors = report.render_tables(
         uri,
@@ -246,7 +257,33 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
     wall = time.perf_counter() - start
     report_id = log_report(uri, plan, opts, results, files, wall)
     how = executor.description + (", seeds of a cell batched" if batched else "")
-    return StudyResult(plan, uri, how, results, wall, files, report_id, errors, embed_failures, separation)
+    return StudyResult(
+        plan, uri, how, results, wall, files, report_id, errors, embed_failures, separation, *publisher.outcomes()
+    )
+
+
+class Publisher:
+    """``run_grid``'s ``on_result``: the progress line, then (with a results dataset) the cell's export the minute
+    it ends, so a long study loses no finished result to a crash or a killed machine. A file holding other values
+    is one error line, not an exception: the cells still running go on."""
+
+    def __init__(self, uri: str, root: Path | None, progress: Callable[[CellResult], None] | None) -> None:
+        self.uri, self.root, self.progress = uri, root, progress
+        self.published: list[tuple[Path, str]] = []
+        self.errors: list[str] = []
+
+    def __call__(self, res: CellResult) -> None:
+        if self.progress is not None:
+            self.progress(res)
+        if self.root is None or res.failed or res.run_id is None:
+            return
+        try:
+            self.published.append(report.publish_run(self.uri, res.run_id, self.root))
+        except ValueError as exc:  # reports' ResultsError: the file holds other values
+            self.errors.append(f"{res.cell.name}: {exc}")
+
+    def outcomes(self) -> tuple[list[tuple[Path, str]], list[str]]:
+        return self.published, self.errors
 
 
 def _expand(plan: Plan, opts: StudyOptions) -> list[Cell]:
@@ -466,6 +503,10 @@ def format_summary(result: StudyResult) -> str:
         if "failed_cells.txt" in result.files:
             lines.append(f"  tracebacks: {result.files['failed_cells.txt']}")
     lines += [f"  render error: {e}" for e in result.render_errors]
+    if result.published or result.publish_errors:
+        written = sum(status != "unchanged" for _, status in result.published)
+        lines.append(f"  results in {plan.results_dir}: {written} written, {len(result.published) - written} unchanged")
+        lines += [f"  results error: {e}" for e in result.publish_errors]
     if result.files:
         lines.append(f"  files in {plan.out_dir}: {' '.join(sorted(result.files))}")
     lines.append(f"  report run {result.report_run_id} in experiment {report_experiment_name(plan.experiment)}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import pickle
 import re
 import shutil
@@ -28,7 +29,7 @@ from harness.studies.executors import CellResult, DaskExecutor, Outcome, group_n
 from harness.studies.grid import expand
 from harness.studies.study import StudyOptions, StudyResult, paper_table, tsne
 from reports.collect import load_runs
-from reports.exchange import export_runs
+from reports.exchange import export_run
 
 OVERRIDES = {"schedule.num_iterations": 2, "schedule.num_train_steps_per_itr": 5}
 METHODS, ENVS, SEEDS = ("pearl", "metacard"), ("point-robot",), (0, 1)
@@ -197,7 +198,11 @@ def test_rerun_reuses_finished_cells_and_adds_no_mlflow_run(scenario: Scenario) 
 def test_results_holds_each_finished_cell_as_reports_export_writes_it_and_keeps_a_file_of_other_values(
     scenario: Scenario, tmp_path: Path
 ) -> None:
-    exported = {e.path.relative_to(tmp_path): e.path.read_text() for e in export_runs(scenario.uri, tmp_path)}
+    seed0 = [c.run_id for c in scenario.first.cells if c.cell.config.seed == 0 and c.run_id is not None]
+    exported = {}
+    for run_id in seed0:  # one run at a time: the tsne test adds latents to pearl s1 meanwhile
+        path = export_run(scenario.uri, run_id, tmp_path).path
+        exported[path.relative_to(tmp_path)] = path.read_text()
     written = {p.relative_to(scenario.results): p.read_text() for p in scenario.results.rglob("*.json")}
     held = Path("smoke", "point-robot", "pearl", "seed1.json")
     assert written.pop(held) == '{"config_hash": "0123456789abcdef"}\n'  # left as it was
@@ -226,7 +231,7 @@ def test_dask_cluster_runs_a_grid_into_one_store(mlflow_uri: str, tmp_path: Path
     assert {(r.data.tags["seed"], r.info.status) for r in runs} == {("0", "FINISHED"), ("1", "FINISHED")}
 
 
-def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenario) -> None:
+def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenario, tmp_path: Path) -> None:
     opts = StudyOptions(
         methods=("pearl",),
         envs=ENVS,
@@ -241,6 +246,7 @@ def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenar
         tsne_tasks=4,
         bootstrap_reps=100,
         progress=False,
+        results_dir=tmp_path / "results",
     )
     result = tsne(opts)
     assert result.ok, (result.render_errors, [o.traceback or o.error for o in result.embed_failures])
@@ -254,6 +260,11 @@ def test_tsne_logs_latents_of_many_trials_and_scores_separation(scenario: Scenar
     (scores,) = result.separation.values()
     assert set(scores) == {"silhouette", "probe_accuracy"}
     assert "| PEARL (seed 1) | 12 | 4 |" in result.files["tsne_point-robot.md"].read_text()
+    # its results file is written once, after the embedding, with the latents it logged
+    (published,) = result.published
+    assert published == (tmp_path / "results" / "smoke" / "point-robot" / "pearl" / "seed1.json", "written")
+    field = json.loads(published[0].read_text())["latents_tsne"]
+    assert (field["trials"], field["tasks"]) == (3, 4)
 
 
 # ---- seeds as a batch dimension (docs/seeds.md): run_grid(batch_seeds=True), --batch-seeds ----------

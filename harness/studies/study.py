@@ -227,7 +227,7 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
         uri, plan.experiment, opts.checkpoint_dir, fresh=opts.fresh, progress=False, device=opts.device
     )
     progress = print_progress(len(cells)) if opts.progress else None
-    publisher = Publisher(uri, plan.results_dir, progress)
+    publisher = Publisher(uri, plan.results_dir, progress, hold=study == "tsne")
     results = run_grid(cells, run_opts, executor, publisher, batch_seeds=batched)
 
     files, errors = report.render_tables(
@@ -243,6 +243,7 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
     separation: dict[str, dict[str, float]] = {}
     if study == "tsne":
         embed_failures = _embed_all(uri, results, opts, executor)
+        publisher.publish_held()
         for env in plan.envs:
             try:
                 tsne_files, scores = render_tsne_latents(uri, plan.out_dir, env, results)
@@ -265,10 +266,15 @@ def run_study(study: str, opts: StudyOptions) -> StudyResult:
 class Publisher:
     """``run_grid``'s ``on_result``: the progress line, then (with a results dataset) the cell's export the minute
     it ends, so a long study loses no finished result to a crash or a killed machine. A file holding other values
-    is one error line, not an exception: the cells still running go on."""
+    is one error line, not an exception: the cells still running go on. With ``hold`` the exports wait for
+    `publish_held` (the tsne study: each file is written once, with the ``latents_tsne`` its run gets after the
+    grid)."""
 
-    def __init__(self, uri: str, root: Path | None, progress: Callable[[CellResult], None] | None) -> None:
-        self.uri, self.root, self.progress = uri, root, progress
+    def __init__(
+        self, uri: str, root: Path | None, progress: Callable[[CellResult], None] | None, hold: bool = False
+    ) -> None:
+        self.uri, self.root, self.progress, self.hold = uri, root, progress, hold
+        self.held: list[CellResult] = []
         self.published: list[tuple[Path, str]] = []
         self.errors: list[str] = []
 
@@ -277,10 +283,22 @@ class Publisher:
             self.progress(res)
         if self.root is None or res.failed or res.run_id is None:
             return
+        if self.hold:
+            self.held.append(res)
+        else:
+            self._publish(res.cell.name, res.run_id)
+
+    def publish_held(self) -> None:
+        for res in self.held:
+            self._publish(res.cell.name, str(res.run_id))
+        self.held = []
+
+    def _publish(self, name: str, run_id: str) -> None:
+        assert self.root is not None  # only cells of a study with a results dataset get here
         try:
-            self.published.append(report.publish_run(self.uri, res.run_id, self.root))
+            self.published.append(report.publish_run(self.uri, run_id, self.root))
         except ValueError as exc:  # reports' ResultsError: the file holds other values
-            self.errors.append(f"{res.cell.name}: {exc}")
+            self.errors.append(f"{name}: {exc}")
 
     def outcomes(self) -> tuple[list[tuple[Path, str]], list[str]]:
         return self.published, self.errors

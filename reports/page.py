@@ -1,9 +1,10 @@
 """``docs/results.md`` from the results dataset alone: ``python -m reports page`` (``nox -s results_page``).
 
-Per budget: Table 1 in its blocks, the adaptation gain, the aggregates, the L_CARD ablation where it ran, one
-learning-curve table per task (mean test score over seeds at each evaluation), each run's end-of-run hints and
-the list of runs with their config hashes, commits, CPU model and times. Deterministic (bootstraps seeded), so the
-committed page can be checked against what the committed data renders (``tests/test_results_page.py``).
+Per budget: which cells have runs (the coverage), Table 1 in its blocks, the adaptation gain, the aggregates, the
+L_CARD ablation where it ran, one learning-curve table per task (mean test score over seeds at each evaluation),
+each run's end-of-run hints and the list of runs with their config hashes, commits, CPU model and times.
+Deterministic (bootstraps seeded), so the committed page can be checked against what the committed data renders
+(``tests/test_results_page.py``).
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from reports.collect import metric_key
 from reports.hints import run_hints
 from reports.labels import (
     DEFAULT_INTERVAL,
+    DEFAULT_VARIANT,
     PAPER_ENV_ORDER,
     PAPER_METHOD_ORDER,
     REFERENCE_METHODS,
+    TABLE_BLOCKS,
     env_label,
     method_label,
     ordered,
@@ -131,6 +134,33 @@ HINTS_CAPTION = (
 )
 
 
+def coverage_table(runs: pd.DataFrame) -> str:
+    """The seeds each (task, method) cell has, over every task of Table 1's blocks and every method of the paper
+    and the reference rows, so the page says which cells are still missing (a table shows only tasks with runs).
+    Other variants (e.g. MetaCARD without L_CARD) get a column where they ran; so do tasks outside the blocks."""
+    methods = [*PAPER_METHOD_ORDER, *REFERENCE_METHODS]
+    pairs = set(zip(runs["method"], runs["variant"], strict=True))
+    keys = ordered_rows(pairs | {(m, DEFAULT_VARIANT) for m in methods}, methods)
+    blocks = [(title, list(envs)) for title, envs in TABLE_BLOCKS]
+    known = {env for _, envs in blocks for env in envs}
+    other = ordered((env for env in runs["env"] if env not in known), PAPER_ENV_ORDER)
+    blocks += [("Other tasks", other)] if other else []
+    seeds = runs.groupby(["env", "method", "variant"])["seed"].apply(lambda s: sorted(set(s))).to_dict()
+    lines = ["| block | task | " + " | ".join(method_label(*key) for key in keys) + " |"]
+    lines.append("|---|---|" + "---:|" * len(keys))
+    filled = total = 0
+    for title, envs in blocks:
+        for env in envs:
+            cells = [", ".join(map(str, seeds.get((env, *key), []))) or MISSING for key in keys]
+            filled += sum(cell != MISSING for key, cell in zip(keys, cells, strict=True) if key[1] == DEFAULT_VARIANT)
+            total += len(methods)
+            lines.append(f"| {title} | {env_label(env)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + (
+        f"\n\nThe seeds finished in each cell; {MISSING}: no run. {filled} of the {total} cells of these tasks ×"
+        f" the {len(methods)} methods (default variants) have a run.\n"
+    )
+
+
 def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -> str:
     require_unique_cells(runs)
     n_runs, n_cells = len(runs), runs.groupby(["method", "variant", "env"]).ngroups
@@ -139,6 +169,8 @@ def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -
         f"## Budget `{budget}`",
         f"{n_runs} runs in {n_cells} cells (method × task), {hours:.1f} CPU hours"
         " (process CPU time where recorded, else wall time).",
+        "### Coverage",
+        coverage_table(runs),
         "### Table 1",
         _blocks(runs, lambda frame, envs: build_table1(frame, envs, label="tab:table1")),
         "### Adaptation gain",

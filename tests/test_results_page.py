@@ -56,3 +56,28 @@ def test_the_hint_table_reads_each_runs_hints_from_its_record(tmp_path: Path) ->
     (folder / "seed0.json").write_text(json.dumps(record), encoding="utf-8")
     source = ResultsSource((tmp_path / "results",))
     assert hint_table(source.records(), source.runs()) == "No run gets a hint.\n"
+
+
+def test_the_coverage_table_lists_every_task_and_method_with_the_seeds_each_cell_has() -> None:
+    import pandas as pd
+
+    from reports.page import coverage_table
+
+    runs = pd.DataFrame(
+        [
+            ("reach", "pearl", "default", 1),
+            ("reach", "pearl", "default", 0),
+            ("ant-goal", "metacard", "no-lcard", 0),
+            ("point-robot", "sac", "default", 2),
+        ],
+        columns=["env", "method", "variant", "seed"],
+    )
+    lines = coverage_table(runs).splitlines()
+    header = "| block | task | RL² | variBAD | CCM | PEARL | SFC | MetaCARD | MetaCARD (w/o L_CARD) |"
+    assert lines[0] == header + " SAC (memoryless) | Oracle (task observed) |"
+    assert "| Meta-World ML1 controls | Reach | — | — | — | 0, 1 | — | — | — | — | — |" in lines
+    assert "| MuJoCo | Ant-Goal | — | — | — | — | — | — | 0 | — | — |" in lines
+    assert "| Other tasks | Point-Robot | — | — | — | — | — | — | — | 2 | — |" in lines
+    assert len(lines) == 2 + 16 + 1 + 2  # header, the 16 tasks of the blocks, the toy, the caption
+    # (8 ML1 + 2 controls + 6 MuJoCo + 1 toy) × 8 methods; the no-lcard variant is not one of them
+    assert lines[-1].endswith("2 of the 136 cells of these tasks × the 8 methods (default variants) have a run.")

@@ -47,4 +47,9 @@ def test_controls_run_at_smoke(method: str, name: str, tmp_path: Path, mlflow_ur
     metrics = MlflowClient(mlflow_uri).get_run(out.run_id).data.metrics
     assert out.status == "finished"
     assert 0.0 <= metrics["eval/test/success_rate"] <= 1.0 and np.isfinite(metrics["eval/test/return"])
-    assert "eval/test/min_obj_to_target" in metrics
+    # Meta-World's progress signals, as far as the task measures them (NOT_MEASURED: reach's near_object is the
+    # hand-goal distance and its grasp_success a constant, so neither is logged); a distance within the table
+    assert 0.0 < metrics["eval/test/min_obj_to_target"] < 1.0
+    logged = {key for key in metrics if key.startswith("eval/test/max_")}
+    measured = {"reach": set(), "push": {"eval/test/max_near_object", "eval/test/max_grasp_success"}}
+    assert logged == measured[name]

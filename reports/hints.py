@@ -133,6 +133,34 @@ def no_success_hint(
     return f"{head}; the object moved toward its target but never within the success radius: {where}"
 
 
+FLAT_FRACTION = 0.1
+"""`flat_return_hint` calls a return curve flat while its best evaluation rose less than this fraction of the first
+evaluation's magnitude (at least `FLAT_FLOOR`) above the first. Measured at small, b4e4adf, seed 0: ant-goal sac
+−552 → best −532 (0.04) and PEARL −555 → −527 (0.05), half-cheetah-dir sac 0.7 → 0.8 (0.01 of the floor), each
+flat to the eye; half-cheetah-dir PEARL 15 → 486 and MetaCARD −5 → 522 learn."""
+
+FLAT_FLOOR = 10.0
+"""The magnitude `FLAT_FRACTION` applies to where the first evaluation's return is near 0 (half-cheetah-dir)."""
+
+
+def flat_return_hint(returns: History) -> str | None:
+    """A one-line hint when a return-scored run's test return never rose clearly above its first evaluation, else
+    None. ``returns``: the run's (env step, value) of ``eval/test/return``, read where the task has no success
+    rate (MuJoCo, the toys). Flagged when the best evaluation is less than `FLAT_FRACTION` of
+    max(|first|, `FLAT_FLOOR`) above the first: nothing was learned at this budget that the evaluations show.
+    The best of noisy evaluations is biased upward, so a flagged run is flat beyond doubt."""
+    if len(returns) < 3:
+        return None
+    first = returns[0][1]
+    step, best = max(returns, key=lambda sv: sv[1])
+    if best - first >= FLAT_FRACTION * max(abs(first), FLAT_FLOOR):
+        return None
+    return (
+        f"test return flat: {first:.1f} at the first evaluation, best {best:.1f} (at {step:,} env steps),"
+        f" {returns[-1][1]:.1f} at the last"
+    )
+
+
 def run_hints(metrics: Mapping[str, float], history: Callable[[str], History]) -> list[str]:
     """Every hint that fires for a run: ``metrics`` its last values, ``history(key)`` a metric's history (empty
     where the run never logged it)."""
@@ -141,6 +169,8 @@ def run_hints(metrics: Mapping[str, float], history: Callable[[str], History]) -
         success = history("eval/test/success_rate")
         progress = (history(f"eval/test/{k}") for k in ("min_obj_to_target", "max_near_object"))
         hints += [collapse_hint(success), no_success_hint(success, *progress)]
+    elif "eval/test/return" in metrics:
+        hints.append(flat_return_hint(history("eval/test/return")))
     if "train/q_mean" in metrics:
         hints.append(overestimation_hint(history("train/q_mean"), history("diag/replay_return")))
     return [hint for hint in hints if hint]

@@ -17,7 +17,14 @@ from harness.training.diagnostics import ReplayReturn, log_pi_above_uniform, red
 from harness.training.protocol import eval_metrics, evaluate
 from harness.training.vec_env import VecMetaEnv
 from metacard.core.types import Belief
-from reports.hints import collapse_hint, no_success_hint, overestimation_hint, run_hints, verdict
+from reports.hints import (
+    collapse_hint,
+    flat_return_hint,
+    no_success_hint,
+    overestimation_hint,
+    run_hints,
+    verdict,
+)
 
 
 def test_returns_to_go_restart_at_each_episode() -> None:
@@ -222,6 +229,23 @@ def test_no_success_hint_names_the_stage_a_never_successful_run_stopped_at() -> 
     assert no_success_hint(_curve([0.0])) is None  # too short to call
 
 
+def test_flat_return_hint_flags_a_return_curve_whose_best_barely_clears_its_first_evaluation() -> None:
+    # PEARL ant-goal at small, seed 0 (4e19c029e42e57fd): -555 -> best -527, a rise of 0.05 of |first|
+    pearl_ant = _curve([-555.2, -549.4, -535.9, -560.8, -537.5, -539.3, -527.0, -533.8, -579.7, -560.2])
+    assert flat_return_hint(pearl_ant) == (
+        "test return flat: -555.2 at the first evaluation, best -527.0 (at 67,500 env steps), -560.2 at the last"
+    )
+    # the boundary: a rise of 0.1 of |first| is not flat
+    assert flat_return_hint(_curve([-500.0, -450.0, -520.0])) is None
+    assert flat_return_hint(_curve([-500.0, -450.5, -520.0])) is not None
+    # near 0 the floor of 10 applies: sac half-cheetah-dir (0.7 -> best 0.8) is flat, a rise of 1 is not
+    assert flat_return_hint(_curve([0.7, -3.2, 0.8])) is not None
+    assert flat_return_hint(_curve([0.0, 1.0, -2.0])) is None
+    # MetaCARD half-cheetah-dir at small, seed 0 (deebadfe4347648b) learns; two evaluations judge nothing
+    assert flat_return_hint(_curve([-4.6, -54.1, 150.3, 278.1, 521.6])) is None
+    assert flat_return_hint(_curve([-555.0, -556.0])) is None
+
+
 def test_run_hints_applies_each_hint_to_the_metrics_the_run_logged() -> None:
     histories = {
         "eval/test/success_rate": _curve([0.0, 0.6, 0.0, 0.0]),
@@ -237,6 +261,12 @@ def test_run_hints_applies_each_hint_to_the_metrics_the_run_logged() -> None:
     ]
     # no success metric logged (MuJoCo): the success hints are not asked for, whatever the history says
     assert run_hints({"train/q_mean": 300.0}, lambda key: never.get(key, [])) == []
+    # a return-scored run (MuJoCo) gets the flat-return hint, a success-scored one never does
+    flat = {"eval/test/return": _curve([-550.0, -540.0, -560.0]), "eval/test/success_rate": _curve([0.2] * 3)}
+    assert run_hints({"eval/test/return": -560.0}, lambda key: flat.get(key, [])) == [
+        "test return flat: -550.0 at the first evaluation, best -540.0 (at 30,000 env steps), -560.0 at the last"
+    ]
+    assert run_hints({"eval/test/return": -560.0, "eval/test/success_rate": 0.2}, lambda k: flat.get(k, [])) == []
     assert run_hints({"diag/log_pi_above_uniform": 0.05}, lambda key: []) == [
         "policy still near-uniform (mean log π +0.05 nats from the uniform policy's)"
     ]

@@ -136,6 +136,8 @@ def export_run(tracking_uri: str, run_id: str, out: Path, force: bool = False) -
         run = client.get_run(run_id)
         if run.info.status != "FINISHED":
             raise ResultsError(f"run {run_id} is {run.info.status}, not FINISHED: nothing was written")
+        if run_kind(run.data.tags) != "run" or "config_hash" not in run.data.tags:
+            raise ResultsError(f"run {run_id} is not a benchmark run (tag kind=run): nothing was written")
         experiment = client.get_experiment(run.info.experiment_id).name
         record = record_from_run(client, run, experiment)
     again = f"python -m reports export --tracking-uri {tracking_uri} --out {out} --force"

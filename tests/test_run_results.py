@@ -42,9 +42,12 @@ def test_run_results_writes_the_exported_file_then_finds_it_unchanged_and_refuse
     assert path.read_text() == edited
 
 
-def test_export_run_refuses_a_run_that_has_not_finished(tmp_path: Path, mlflow_uri: str) -> None:
+def test_export_run_refuses_a_run_that_has_not_finished_or_is_no_benchmark_run(tmp_path: Path, mlflow_uri: str) -> None:
     client = MlflowClient(mlflow_uri)
     run = client.create_run(client.create_experiment("e"))
     with pytest.raises(ResultsError, match=f"^run {run.info.run_id} is RUNNING, not FINISHED: nothing was written$"):
+        export_run(mlflow_uri, run.info.run_id, tmp_path / "results")
+    client.set_terminated(run.info.run_id)  # FINISHED, but no benchmark run: no kind=run, no config_hash
+    with pytest.raises(ResultsError, match=f"^run {run.info.run_id} is not a benchmark run \\(tag kind=run\\)"):
         export_run(mlflow_uri, run.info.run_id, tmp_path / "results")
     assert not (tmp_path / "results").exists()

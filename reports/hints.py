@@ -15,7 +15,7 @@ History = Sequence[tuple[int, float]]
 """A metric's (env step, value) pairs in step order."""
 
 
-def verdict(metrics: Mapping[str, float]) -> str | None:
+def verdict(metrics: Mapping[str, float], replay_returns: History = ()) -> str | None:
     """A one-line hint when the last iteration's diagnostics look stuck, else None.
 
     Near-uniform: mean log π within 0.2 nats of the uniform policy's (`log_pi_above_uniform`).
@@ -26,15 +26,20 @@ def verdict(metrics: Mapping[str, float]) -> str | None:
     small, Q ≈ 3–4 G while the policy improved. Where G ≤ 1 nothing is judged: a buffer that holds
     episodes run on the prior belief sits near or below 0 on a direction task while Q values the
     inferred direction (half-cheetah-dir at small, b4e4adf: MetaCARD Q 738 vs G −61, PEARL 515 vs −24,
-    both learning, test return 522 and 451).
+    both learning, test return 522 and 451). Nor is "Q above 10 G" judged where ``replay_returns`` (the run's
+    (env step, G) history, where known) shows G at or below 0 earlier in the run: a ratio to a mean that has
+    just crossed 0 says nothing (sac half-cheetah-mass at small, 456dbde62eb730c4: G −36 → +26 as better
+    episodes filled the buffer, Q 357, test return 14 → 59).
     """
     hints = []
     gap = metrics.get("diag/log_pi_above_uniform")
     if gap is not None and abs(gap) < 0.2:
         hints.append(f"policy still near-uniform (mean log π {gap:+.2f} nats from the uniform policy's)")
     q, g = metrics.get("train/q_mean"), metrics.get("diag/replay_return")
-    if q is not None and g is not None and np.isfinite(g) and g > 1 and (q > 10 * g or q < g / 10):
-        hints.append(f"Q far from returns (mean Q {q:.1f} vs replayed discounted return {g:.1f})")
+    if q is not None and g is not None and np.isfinite(g) and g > 1:
+        crossed = any(value <= 0 for _, value in replay_returns)
+        if (q > 10 * g and not crossed) or q < g / 10:
+            hints.append(f"Q far from returns (mean Q {q:.1f} vs replayed discounted return {g:.1f})")
     return "; ".join(hints) if hints else None
 
 
@@ -164,7 +169,7 @@ def flat_return_hint(returns: History) -> str | None:
 def run_hints(metrics: Mapping[str, float], history: Callable[[str], History]) -> list[str]:
     """Every hint that fires for a run: ``metrics`` its last values, ``history(key)`` a metric's history (empty
     where the run never logged it)."""
-    hints = [verdict(metrics)]
+    hints = [verdict(metrics, history("diag/replay_return"))]
     if "eval/test/success_rate" in metrics:
         success = history("eval/test/success_rate")
         progress = (history(f"eval/test/{k}") for k in ("min_obj_to_target", "max_near_object"))

@@ -67,6 +67,12 @@ def test_episode_reductions_and_verdict() -> None:
     # MetaCARD half-cheetah-dir at small (deebadfe4347648b), learning: prior-belief episodes keep G below 0
     assert verdict({"diag/log_pi_above_uniform": 3.0, "train/q_mean": 738.5, "diag/replay_return": -61.0}) is None
     assert "Q far" in verdict({"train/q_mean": 1001.0, "diag/replay_return": 100.0})  # just over 10 G
+    # sac half-cheetah-mass at small (456dbde62eb730c4), learning: the buffer's G crossed 0 during the run
+    hc_mass = {"train/q_mean": 357.0, "diag/replay_return": 26.4}
+    assert verdict(hc_mass, [(18_000, -36.1), (78_000, 2.4), (116_000, 26.4)]) is None
+    assert "Q far" in verdict(hc_mass, [(18_000, 3.0), (116_000, 26.4)])  # G positive throughout: judged
+    assert "Q far" in verdict(hc_mass)  # no history given
+    assert "Q far" in verdict({"train/q_mean": 5.0, "diag/replay_return": 100.0}, [(0, -1.0)])  # Q below G / 10
 
 
 def _curve(values: list[float], every: int = 7_500) -> list[tuple[int, float]]:

@@ -86,6 +86,11 @@ def record_from_run(client: MlflowClient, run: Run, experiment: str) -> dict[str
     return build_record(run.data.tags, config, histories, source, latents, latents_tsne)
 
 
+def _is_benchmark_run(tags: dict[str, str]) -> bool:
+    """A harness run (tag ``kind=run``) with its config hash: what the results dataset holds."""
+    return run_kind(tags) == "run" and "config_hash" in tags
+
+
 def _benchmark_runs(
     tracking_uri: str, experiments: Sequence[str] | None, budget: str | None
 ) -> tuple[MlflowClient, list[tuple[Run, str]]]:
@@ -96,9 +101,7 @@ def _benchmark_runs(
     chosen = [
         (run, names[run.info.experiment_id])
         for run in runs
-        if run_kind(run.data.tags) == "run"
-        and "config_hash" in run.data.tags
-        and (budget is None or run.data.tags.get("budget") == budget)
+        if _is_benchmark_run(run.data.tags) and (budget is None or run.data.tags.get("budget") == budget)
     ]
     return client, sorted(chosen, key=lambda pair: (pair[0].info.end_time or 0, pair[0].info.run_id))
 
@@ -136,7 +139,7 @@ def export_run(tracking_uri: str, run_id: str, out: Path, force: bool = False) -
         run = client.get_run(run_id)
         if run.info.status != "FINISHED":
             raise ResultsError(f"run {run_id} is {run.info.status}, not FINISHED: nothing was written")
-        if run_kind(run.data.tags) != "run" or "config_hash" not in run.data.tags:
+        if not _is_benchmark_run(run.data.tags):
             raise ResultsError(f"run {run_id} is not a benchmark run (tag kind=run): nothing was written")
         experiment = client.get_experiment(run.info.experiment_id).name
         record = record_from_run(client, run, experiment)

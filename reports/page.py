@@ -141,10 +141,9 @@ def coverage_table(runs: pd.DataFrame) -> str:
     methods = [*PAPER_METHOD_ORDER, *REFERENCE_METHODS]
     pairs = set(zip(runs["method"], runs["variant"], strict=True))
     keys = ordered_rows(pairs | {(m, DEFAULT_VARIANT) for m in methods}, methods)
+    present = dict(table_blocks(runs, None))  # its "Other tasks": the envs of no block
     blocks = [(title, list(envs)) for title, envs in TABLE_BLOCKS]
-    known = {env for _, envs in blocks for env in envs}
-    other = ordered((env for env in runs["env"] if env not in known), PAPER_ENV_ORDER)
-    blocks += [("Other tasks", other)] if other else []
+    blocks += [("Other tasks", present["Other tasks"])] if "Other tasks" in present else []
     seeds = runs.groupby(["env", "method", "variant"])["seed"].apply(lambda s: sorted(set(s))).to_dict()
     lines = ["| block | task | " + " | ".join(method_label(*key) for key in keys) + " |"]
     lines.append("|---|---|" + "---:|" * len(keys))

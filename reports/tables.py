@@ -124,11 +124,20 @@ def _mark_best(cells: list[Cell], decimals: int) -> list[Cell]:
     return [Cell(cell.text, cell.value, tie(cell.value)) for cell in cells]
 
 
+def _mark_meta_rl(cells: list[Cell], row_keys: Sequence[tuple[str, str]], decimals: int) -> list[Cell]:
+    """`_mark_best` over the meta-RL rows of a column only: the reference rows (memoryless SAC, the oracle)
+    bound what inference can add; they are not contenders, so they are never bolded."""
+    ranked = [r for r, (method, _) in enumerate(row_keys) if method not in REFERENCE_METHODS]
+    marked = dict(zip(ranked, _mark_best([cells[r] for r in ranked], decimals), strict=True))
+    return [marked.get(r, cell) for r, cell in enumerate(cells)]
+
+
 def tie_rule(decimals: int) -> str:
-    """The bolding rule of ``_mark_best`` in words, for captions."""
+    """The bolding rule of ``_mark_meta_rl`` in words, for captions."""
     return (
-        f"best mean per column in bold, with every mean less than {10.0**-decimals:.{decimals}f} below it "
-        "(a tie at the displayed precision); no bold where all tie"
+        f"best meta-RL mean per column in bold (the reference rows, SAC and the oracle, are not ranked), with every"
+        f" mean less than {10.0**-decimals:.{decimals}f} below it (a tie at the displayed precision); no bold where"
+        " all tie"
     )
 
 
@@ -251,8 +260,7 @@ def build_table1(
                 columns[i].append(Cell(cell_text(mean, se, n, decimals), float(mean)))
             else:
                 columns[i].append(Cell(MISSING))
-    ranked = sum(method not in REFERENCE_METHODS for method, _ in row_keys)
-    columns = [_mark_best(column[:ranked], decimals) + column[ranked:] for column in columns]
+    columns = [_mark_meta_rl(column, row_keys, decimals) for column in columns]
     rows = [
         Row(method_label(method, variant), tuple(column[r] for column in columns))
         for r, (method, variant) in enumerate(row_keys)
@@ -441,7 +449,8 @@ def _common_seeds(
 def _iqm_columns(
     matrices: Matrices, row_keys: Sequence[tuple[str, str]], reps: int, alpha: float, seed: int, decimals: int
 ) -> list[list[Cell]]:
-    """One column per split: each row's IQM with its stratified-bootstrap CI, the best in bold (`_mark_best`)."""
+    """One column per split: each row's IQM with its stratified-bootstrap CI, the best meta-RL row in bold
+    (`_mark_meta_rl`)."""
     columns = []
     for split in SPLITS:
         column = []
@@ -453,7 +462,7 @@ def _iqm_columns(
             point = iqm(matrix)
             low, high = stratified_bootstrap_ci(matrix, iqm, reps, alpha, seed)
             column.append(Cell(_interval_text(point, low, high, decimals), point))
-        columns.append(_mark_best(column, decimals))
+        columns.append(_mark_meta_rl(column, row_keys, decimals))
     return columns
 
 

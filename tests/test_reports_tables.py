@@ -456,6 +456,17 @@ def test_ties_are_differences_below_display_precision_and_all_ties_bold_nothing(
     assert "less than 0.01 below it (a tie at the displayed precision); no bold where all tie" in caption
 
 
+def test_the_reference_rows_are_never_bolded_in_table1_or_the_aggregate() -> None:
+    # memoryless SAC and the oracle above every meta-RL method: PEARL is still the column's best
+    finals = {"pearl": [0.5, 0.5], "metacard": [0.3, 0.3], "sac": [0.9, 0.9], "oracle": [1.0, 1.0]}
+    assert _bold(finals) == ["PEARL"]
+    aggregate = build_aggregate(_one_env_frame(finals), reps=50)
+    iqm_test = aggregate.groups.index("IQM success rate (%)") * 2 + 1
+    assert [row.label for row in aggregate.rows if row.cells[iqm_test].best] == ["PEARL"]
+    for caption in (build_table1(_one_env_frame(finals)).caption, aggregate.caption):
+        assert "(the reference rows, SAC and the oracle, are not ranked)" in caption
+
+
 def test_each_suite_is_scored_by_the_metric_it_is_tuned_by() -> None:
     from harness.studies.tuning.space import OBJECTIVE_METRIC
     from harness.suites import suite_kind

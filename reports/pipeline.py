@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
@@ -409,25 +409,22 @@ def _set_caption(out_dir: Path, stem: str, text: str) -> Path:
     return _write(path, "\n".join(lines) + "\n")
 
 
-def render_tsne_runs(
-    source: str | RunSource,
-    out_dir: Path,
-    env: str,
-    runs: Sequence[tuple[str, str]],
-    artifact: str | Sequence[str] = "latents.npz",
-    split: str = "test",
-    random_state: int = 0,
-    skipped: Sequence[str] = (),
-) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
-    """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``; several
-    names: the first one each run has):
-    writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md``, sets the figure's entry of ``captions.md``
-    (`_set_caption`) and returns the files and the separation scores by title. A panel whose latents hold
-    ``z_untrained`` shows the untrained encoder's scores beside its own."""
-    panels, lines, scores, skipped, with_refs = [], [], {}, list(skipped), []
-    source = as_source(source)
-    names = (artifact,) if isinstance(artifact, str) else tuple(artifact)
-    artifact = " or ".join(names)
+@dataclass(frozen=True)
+class _ScoredLatents:
+    """One run's latents of the chosen split, their task labels and separation scores."""
+
+    title: str
+    latents: Latents
+    labels: np.ndarray  # [K] task index, or "split/task" with split "all"
+    scores: dict[str, float]  # `separation_scores`
+
+
+def _score_runs(
+    source: RunSource, runs: Sequence[tuple[str, str]], names: Sequence[str], split: str, random_state: int
+) -> tuple[list[_ScoredLatents], list[str]]:
+    """Stage 1 of `render_tsne_runs`: each (title, run_id)'s latents, from the first of the artifact ``names``
+    it has, with their scores; and a line per run that cannot be drawn, saying why."""
+    scored, skipped, artifact = [], [], " or ".join(names)
     with TemporaryDirectory() as tmp:
         for title, run_id in runs:
             dst = Path(tmp) / run_id.replace("/", "_").replace(":", "_")
@@ -447,32 +444,34 @@ def render_tsne_runs(
                 else latents.task_index
             )
             try:
-                scores[title] = separation_scores(latents.z, labels, random_state)
+                scores = separation_scores(latents.z, labels, random_state)
             except ReportInputError:  # e.g. a last evaluation's latents: one per task
                 skipped.append(
                     f"{label}: run {run_id}'s {path.name} has too few latents per task to score"
                     f" (a {TSNE_ARTIFACT} of several trials would: docs/reports.md)"
                 )
                 continue
-            if latents.references and split != "all":
-                with_refs.append((title, latents))
-            panels.append(TsnePanel(title, embed(latents.z, random_state), labels, scores[title]))
-            chance = np.unique(labels, return_counts=True)[1].max() / labels.size  # the majority-class guess
-            lines.append(
-                f"| {title} | {latents.z.shape[0]} | {np.unique(labels).size} | "
-                f"{scores[title]['silhouette']:.3f} | {scores[title]['probe_accuracy']:.3f} | {chance:.3f} |"
-            )
-    if not panels:
-        raise ReportInputError(f"nothing to draw for {env}: " + "; ".join(skipped))
-    untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
-    panels = [replace(panel, untrained=untrained.get(panel.title)) for panel in panels]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = f"tsne_{env}"
-    figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} ({split} tasks)")
+            scored.append(_ScoredLatents(title, latents, labels, scores))
+    return scored, skipped
+
+
+def _tsne_markdown(
+    env: str, split: str, scored: Sequence[_ScoredLatents], with_refs: Sequence[tuple[str, Latents]],
+    artifact: str, skipped: Sequence[str], random_state: int,
+) -> str:  # fmt: skip
+    """Stage 3 of `render_tsne_runs`: ``tsne_<env>.md``, the separation scores of each run beside chance, the
+    skipped runs, and the reference table where the latents hold references."""
+    rows = []
+    for run in scored:
+        chance = np.unique(run.labels, return_counts=True)[1].max() / run.labels.size  # the majority-class guess
+        rows.append(
+            f"| {run.title} | {run.latents.z.shape[0]} | {np.unique(run.labels).size} | "
+            f"{run.scores['silhouette']:.3f} | {run.scores['probe_accuracy']:.3f} | {chance:.3f} |"
+        )
     markdown = [
         "| Method | latents | tasks | silhouette | probe accuracy | probe chance |",
         "|---|---:|---:|---:|---:|---:|",
-        *lines,
+        *rows,
         "",
         f"Separation of task identity in the latent space, {env_label(env)} ({split} tasks): silhouette "
         "(Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy, next to the accuracy "
@@ -487,9 +486,42 @@ def render_tsne_runs(
     ]
     if with_refs:
         markdown += ["", reference_table(with_refs, random_state)[0]]
+    return "\n".join(markdown) + "\n"
+
+
+def render_tsne_runs(
+    source: str | RunSource,
+    out_dir: Path,
+    env: str,
+    runs: Sequence[tuple[str, str]],
+    artifact: str | Sequence[str] = "latents.npz",
+    split: str = "test",
+    random_state: int = 0,
+    skipped: Sequence[str] = (),
+) -> tuple[dict[str, Path], dict[str, dict[str, float]]]:
+    """t-SNE panels of the given (title, run_id) runs from their ``artifact`` (keys of ``latents.npz``; several
+    names: the first one each run has):
+    writes ``tsne_<env>.{pdf,png}`` and ``tsne_<env>.md``, sets the figure's entry of ``captions.md``
+    (`_set_caption`) and returns the files and the separation scores by title. A panel whose latents hold
+    ``z_untrained`` shows the untrained encoder's scores beside its own."""
+    names = (artifact,) if isinstance(artifact, str) else tuple(artifact)
+    scored, unscored = _score_runs(as_source(source), runs, names, split, random_state)
+    skipped = [*skipped, *unscored]
+    if not scored:
+        raise ReportInputError(f"nothing to draw for {env}: " + "; ".join(skipped))
+    with_refs = [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
+    untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
+    panels = [  # stage 2: the pictures
+        TsnePanel(run.title, embed(run.latents.z, random_state), run.labels, run.scores, untrained.get(run.title))
+        for run in scored
+    ]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = f"tsne_{env}"
+    figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} ({split} tasks)")
+    markdown = _tsne_markdown(env, split, scored, with_refs, " or ".join(names), skipped, random_state)
     files = {
         **save_figure(figure, out_dir, stem),
-        f"{stem}.md": _write(out_dir / f"{stem}.md", "\n".join(markdown) + "\n"),
+        f"{stem}.md": _write(out_dir / f"{stem}.md", markdown),
         "captions.md": _set_caption(out_dir, stem, _tsne_caption(env, split, panels)),
     }
-    return files, scores
+    return files, {run.title: run.scores for run in scored}

@@ -1,8 +1,9 @@
 """``docs/results.md`` from the results dataset alone: ``python -m reports page`` (``nox -s results_page``).
 
 Per budget: which cells have runs (the coverage), Table 1 in its blocks, the adaptation gain, the aggregates, the
-L_CARD ablation where it ran, one learning-curve table per task (mean test score over seeds at each evaluation),
-each run's end-of-run hints and the list of runs with their config hashes, commits, CPU model and times.
+L_CARD ablation where it ran, the latent-context separation scores (Fig. 6) of the embedded runs, one
+learning-curve table per task (mean test score over seeds at each evaluation), each run's end-of-run hints and
+the list of runs with their config hashes, commits, CPU model and times.
 Deterministic (bootstraps seeded), so the committed page can be checked against what the committed data renders
 (``tests/test_results_page.py``).
 """
@@ -29,9 +30,9 @@ from reports.labels import (
     ordered_rows,
     score_spec,
 )
-from reports.pipeline import ablation_markdown, aggregate_markdown, table_blocks
+from reports.pipeline import ablation_markdown, aggregate_markdown, table_blocks, tsne_scores_markdown
 from reports.render import MISSING, to_markdown
-from reports.results import final_value, history
+from reports.results import TSNE_FIELD, final_value, history
 from reports.sources import RESULTS_RUN_PREFIX, ResultsSource
 from reports.stats import require_unique_cells
 from reports.tables import build_adaptation_gain, build_table1
@@ -160,7 +161,26 @@ def coverage_table(runs: pd.DataFrame) -> str:
     )
 
 
-def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -> str:
+def latent_sections(source: ResultsSource, runs: pd.DataFrame) -> list[str]:
+    """Fig. 6's numbers, one section per task with embedded runs (`TSNE_FIELD`, written by ``harness embed``):
+    each method's smallest embedded seed (default variant), scored on its test tasks as ``python -m reports tsne``
+    scores it, which also draws the figure."""
+    records = source.records()
+    embedded = runs[[records[r].get(TSNE_FIELD) is not None for r in runs["run_id"]]]
+    embedded = embedded[embedded["variant"] == DEFAULT_VARIANT]
+    parts = []
+    for env in ordered(embedded["env"], PAPER_ENV_ORDER):
+        env_runs = embedded[embedded["env"] == env]
+        chosen = []
+        for method in ordered(env_runs["method"], PAPER_METHOD_ORDER):
+            run = env_runs[env_runs["method"] == method].sort_values("seed").iloc[0]
+            chosen.append((f"{method_label(method, DEFAULT_VARIANT)} (seed {run['seed']})", run["run_id"]))
+        parts += [f"#### {env_label(env)}", tsne_scores_markdown(source, env, chosen, random_state=PAGE_SEED)]
+    return parts
+
+
+def _budget_section(source: ResultsSource, runs: pd.DataFrame, budget: str) -> str:
+    records = source.records()
     require_unique_cells(runs)
     n_runs, n_cells = len(runs), runs.groupby(["method", "variant", "env"]).ngroups
     hours = sum((records[r].get("cpu_s") or records[r].get("wall_s") or 0.0) for r in runs["run_id"]) / 3600
@@ -181,6 +201,13 @@ def _budget_section(records: dict[str, dict], runs: pd.DataFrame, budget: str) -
     ablation = ablation_markdown(runs, None, PAGE_REPS, PAGE_SEED, DEFAULT_INTERVAL)
     if ablation is not None:
         parts += ["### L_CARD ablation (Fig. 7)", _demote(ablation, 2)]
+    latents = latent_sections(source, runs)
+    if latents:
+        intro = (
+            "Separation of task identity in each method's latent context (`harness embed`; `python -m reports"
+            " tsne --results <dataset> --env <task>` draws the t-SNE figure from the same latents)."
+        )
+        parts += ["### Latent context (Fig. 6)", intro, *latents]
     parts.append("### Learning curves")
     for env in ordered(runs["env"], PAPER_ENV_ORDER):
         parts += [f"#### {env_label(env)}", curve_table(records, runs, env)]
@@ -207,8 +234,8 @@ def render_page(root: Path, roots: Sequence[Path] | None = None) -> str:
     if not files:
         return text + "\nNo runs in the dataset yet.\n"
     source = ResultsSource(tuple(roots or [root]))
-    records = source.records()
+    source.records()  # read and checked once, before the first budget
     runs = source.runs()
     for budget in ordered(runs["budget"], BUDGET_ORDER):
-        text += "\n" + _budget_section(records, runs[runs["budget"] == budget], budget)
+        text += "\n" + _budget_section(source, runs[runs["budget"] == budget], budget)
     return text

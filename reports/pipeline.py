@@ -489,6 +489,19 @@ def _tsne_markdown(
     return "\n".join(markdown) + "\n"
 
 
+def tsne_scores_markdown(
+    source: str | RunSource, env: str, runs: Sequence[tuple[str, str]], split: str = "test", random_state: int = 0
+) -> str:
+    """What `render_tsne_runs` writes to ``tsne_<env>.md`` (the separation scores, beside the untrained encoder's
+    and the raw context's), from each run's `TSNE_ARTIFACT` alone and without drawing: the results page's Fig. 6
+    section. Deterministic in ``random_state``."""
+    scored, skipped = _score_runs(as_source(source), runs, (TSNE_ARTIFACT,), split, random_state)
+    if not scored:
+        raise ReportInputError(f"no latents to score for {env}: " + "; ".join(skipped))
+    with_refs = [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
+    return _tsne_markdown(env, split, scored, with_refs, TSNE_ARTIFACT, skipped, random_state)
+
+
 def render_tsne_runs(
     source: str | RunSource,
     out_dir: Path,

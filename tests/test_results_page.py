@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from reports.cli import main
 from reports.page import hint_table, render_page
 from reports.sources import ResultsSource
@@ -81,3 +83,34 @@ def test_the_coverage_table_lists_every_task_and_method_with_the_seeds_each_cell
     assert len(lines) == 2 + 16 + 1 + 2  # header, the 16 tasks of the blocks, the toy, the caption
     # (8 ML1 + 2 controls + 6 MuJoCo + 1 toy) × 8 methods; the no-lcard variant is not one of them
     assert lines[-1].endswith("2 of the 136 cells of these tasks × the 8 methods (default variants) have a run.")
+
+
+def test_the_latent_section_scores_each_embedded_runs_test_latents(tmp_path: Path) -> None:
+    from reports.page import latent_sections
+    from reports.tsne import separation_scores
+
+    folder = tmp_path / "results" / "small" / "reach"
+    for method in ("metacard", "sac"):  # MetaCARD reach seed 0 was embedded (harness embed); sac has no latent
+        (folder / method).mkdir(parents=True)
+        text = (ROOT / f"results/small/reach/{method}/seed0.json").read_text(encoding="utf-8")
+        (folder / method / "seed0.json").write_text(text, encoding="utf-8")
+    source = ResultsSource((tmp_path / "results",))
+    heading, scores = latent_sections(source, source.runs())
+    tsne = json.loads((folder / "metacard" / "seed0.json").read_text(encoding="utf-8"))["latents_tsne"]
+    test = [i for i, split in enumerate(tsne["split"]) if split == "test"]
+    labels = np.asarray(tsne["task_index"])[test]
+    learned = separation_scores(np.asarray(tsne["z"], dtype=float)[test], labels, 0)
+    untrained = separation_scores(np.asarray(tsne["z_untrained"], dtype=float)[test], labels, 0)
+    assert heading == "#### Reach"
+    row = next(line for line in scores.splitlines() if line.startswith("| MetaCARD (seed 0) | "))
+    assert row == (
+        f"| MetaCARD (seed 0) | {len(test)} | {np.unique(labels).size} | {learned['silhouette']:.3f} |"
+        f" {learned['probe_accuracy']:.3f} | {1 / np.unique(labels).size:.3f} |"
+    )
+    assert f"| {untrained['silhouette']:.2f} / {untrained['probe_accuracy']:.2f} |" in scores
+    assert "SAC" not in scores  # a run without an embedding is not a row
+    record = json.loads((folder / "metacard" / "seed0.json").read_text(encoding="utf-8"))
+    del record["latents_tsne"]
+    (folder / "metacard" / "seed0.json").write_text(json.dumps(record), encoding="utf-8")
+    source = ResultsSource((tmp_path / "results",))
+    assert latent_sections(source, source.runs()) == []

@@ -461,6 +461,7 @@ def _tsne_markdown(
 ) -> str:  # fmt: skip
     """Stage 3 of `render_tsne_runs`: ``tsne_<env>.md``, the separation scores of each run beside chance, the
     skipped runs, and the reference table where the latents hold references."""
+    held = [words for key, words in REFERENCES.items() if any(key in latents.references for _, latents in with_refs)]
     rows = []
     for run in scored:
         chance = np.unique(run.labels, return_counts=True)[1].max() / run.labels.size  # the majority-class guess
@@ -477,8 +478,7 @@ def _tsne_markdown(
         "(Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy, next to the accuracy "
         "of always guessing the most frequent task. On ML1 even untrained encoders separate the tasks well: "
         + (
-            "the table below puts the same scores of an untrained encoder and of the raw context features beside"
-            " the learned ones."
+            f"the table below puts the same scores of the {' and of the '.join(held)} beside the learned ones."
             if with_refs
             else f"this {artifact} holds no references (the tsne study's latents_tsne.npz does; docs/reports.md)."
         ),

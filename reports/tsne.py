@@ -75,17 +75,27 @@ the iteration-0 agent's posterior means through the same protocol, and the mean 
 (obs, act, rew, next obs) of the context each z was inferred from."""
 
 
+REFERENCE_WORDS = {
+    "z_untrained": "the latents of the untrained (iteration-0) encoder run through the same protocol",
+    "context_features": "the raw context features (mean obs, action, reward, next obs of the context each latent"
+    " was inferred from)",
+}
+"""How the caption of `reference_table` describes each of `REFERENCES`."""
+
+
 def reference_table(rows: Sequence[tuple[str, Latents]], seed: int = 0) -> tuple[str, dict[str, dict[str, float]]]:
     """Markdown table: per (title, latents) the silhouette / probe accuracy of the learned z beside the
-    same scores of each of its `REFERENCES` ("–" where a run has none); and the reference scores by
-    title, keyed ``<reference>/<score>``. Labels are the task indices."""
-    header = ["Method", "learned z", *REFERENCES.values()]
+    same scores of each of its `REFERENCES` that some row holds ("–" where a run has none; a reference no row
+    holds, e.g. the context features a results record does not keep, gets no column); and the reference
+    scores by title, keyed ``<reference>/<score>``. Labels are the task indices."""
+    present = [key for key in REFERENCES if any(key in latents.references for _, latents in rows)]
+    header = ["Method", "learned z", *(REFERENCES[key] for key in present)]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     scores: dict[str, dict[str, float]] = {}
     for title, latents in rows:
         own = separation_scores(latents.z, latents.task_index, seed)
         cells, scores[title] = [f"{own['silhouette']:.2f} / {own['probe_accuracy']:.2f}"], {}
-        for key in REFERENCES:
+        for key in present:
             if key not in latents.references:
                 cells.append("–")
                 continue
@@ -93,12 +103,12 @@ def reference_table(rows: Sequence[tuple[str, Latents]], seed: int = 0) -> tuple
             scores[title] |= {f"{key}/{name}": value for name, value in ref.items()}
             cells.append(f"{ref['silhouette']:.2f} / {ref['probe_accuracy']:.2f}")
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    those = "that reference" if len(present) == 1 else "those references"
     lines += [
         "",
-        "Silhouette / probe accuracy of task identity in the learned latents and, on the same rows, in"
-        " the latents of the untrained (iteration-0) encoder run through the same protocol and in the"
-        " raw context features (mean obs, action, reward, next obs of the context each latent was"
-        " inferred from). What the learned context adds is the difference from those references.",
+        "Silhouette / probe accuracy of task identity in the learned latents and, on the same rows, in "
+        + " and in ".join(REFERENCE_WORDS[key] for key in present)
+        + f". What the learned context adds is the difference from {those}.",
     ]
     return "\n".join(lines), scores
 

@@ -75,11 +75,17 @@ def test_context_features_average_the_exploration_episodes_and_reference_table_s
     separated = tasks[:, None] * 10.0 + rng.normal(size=(18, 2))
     noise = rng.normal(size=(18, 2))
     latents = Latents(separated, tasks, np.full(18, "test"), {"z_untrained": noise})
-    text, scores = reference_table([("A", latents)])
-    row = next(line for line in text.splitlines() if line.startswith("| A |"))
-    learned, untrained, raw = row.removeprefix("| A | ").removesuffix(" |").split(" | ")
+    raw_only = Latents(separated, tasks, np.full(18, "test"), {"context_features": separated})
+    text, scores = reference_table([("A", latents), ("B", raw_only)])
+    rows = {line.split(" | ")[0]: line for line in text.splitlines() if line.startswith(("| A |", "| B |"))}
+    learned, untrained, raw = rows["| A"].removeprefix("| A | ").removesuffix(" |").split(" | ")
     assert float(learned.split(" / ")[0]) > 0.8 and float(untrained.split(" / ")[0]) < 0.2 and raw == "–"
+    assert rows["| B"].removeprefix("| B | ").split(" | ")[1] == "–"  # B has no untrained encoder's latents
     assert scores["A"]["z_untrained/silhouette"] < 0.2 and "context_features/silhouette" not in scores["A"]
+    # a reference no row holds (a results record keeps no context features) gets no column and no words
+    text, _ = reference_table([("A", latents)])
+    assert text.splitlines()[0] == "| Method | learned z | untrained encoder |"
+    assert "raw context" not in text and text.endswith("the difference from that reference.")
 
 
 def test_the_tsne_study_defaults_to_a_task_whose_goal_is_hidden_and_to_two_trials_at_smoke() -> None:

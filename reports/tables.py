@@ -106,7 +106,7 @@ def summarise_final(frame: pd.DataFrame, envs: Sequence[str] | None = None) -> p
     return pd.DataFrame(records, columns=list(SUMMARY_COLUMNS))
 
 
-def _mark_best(cells: list[Cell], decimals: int) -> list[Cell]:
+def mark_best(cells: list[Cell], decimals: int) -> list[Cell]:
     """Bold the column's highest value and every value less than one displayed unit
     (``10**-decimals``) below it: differences the reader cannot see are ties, all bold.
     A column where every present value ties (all 0.00, or a single entry) has no bold:
@@ -125,10 +125,10 @@ def _mark_best(cells: list[Cell], decimals: int) -> list[Cell]:
 
 
 def _mark_meta_rl(cells: list[Cell], row_keys: Sequence[tuple[str, str]], decimals: int) -> list[Cell]:
-    """`_mark_best` over the meta-RL rows of a column only: the reference rows (memoryless SAC, the oracle)
+    """`mark_best` over the meta-RL rows of a column only: the reference rows (memoryless SAC, the oracle)
     bound what inference can add; they are not contenders, so they are never bolded."""
     ranked = [r for r, (method, _) in enumerate(row_keys) if method not in REFERENCE_METHODS]
-    marked = dict(zip(ranked, _mark_best([cells[r] for r in ranked], decimals), strict=True))
+    marked = dict(zip(ranked, mark_best([cells[r] for r in ranked], decimals), strict=True))
     return [marked.get(r, cell) for r, cell in enumerate(cells)]
 
 

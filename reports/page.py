@@ -237,7 +237,6 @@ def render_page(root: Path, roots: Sequence[Path] | None = None) -> str:
     if not files:
         return text + "\nNo runs in the dataset yet.\n\n" + paper_section()
     source = ResultsSource(tuple(roots or [root]))
-    source.records()  # read and checked once, before the first budget
     runs = source.runs()
     for budget in ordered(runs["budget"], BUDGET_ORDER):
         text += "\n" + _budget_section(source, runs[runs["budget"] == budget], budget)

@@ -46,7 +46,16 @@ from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
 from reports.tables import build_adaptation_gain, build_aggregate, build_table1
-from reports.tsne import REFERENCES, Latents, TsnePanel, embed, plot_tsne, reference_table, separation_scores
+from reports.tsne import (
+    REFERENCES,
+    Latents,
+    TsnePanel,
+    embed,
+    held_references,
+    plot_tsne,
+    reference_table,
+    separation_scores,
+)
 
 ABLATION = ("metacard", (DEFAULT_VARIANT, "no-lcard"))
 """Fig. 7: MetaCARD with and without L_CARD (beta = 0). Other MetaCARD variants in the runs
@@ -455,13 +464,18 @@ def _score_runs(
     return scored, skipped
 
 
+def _with_references(scored: Sequence[_ScoredLatents], split: str) -> list[tuple[str, Latents]]:
+    """The (title, latents) of the runs whose latents hold references, which are scored on one split only."""
+    return [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
+
+
 def _tsne_markdown(
     env: str, split: str, scored: Sequence[_ScoredLatents], with_refs: Sequence[tuple[str, Latents]],
     artifact: str, skipped: Sequence[str], random_state: int,
 ) -> str:  # fmt: skip
     """Stage 3 of `render_tsne_runs`: ``tsne_<env>.md``, the separation scores of each run beside chance, the
     skipped runs, and the reference table where the latents hold references."""
-    held = [words for key, words in REFERENCES.items() if any(key in latents.references for _, latents in with_refs)]
+    held = [REFERENCES[key] for key in held_references(with_refs)]
     rows = []
     for run in scored:
         chance = np.unique(run.labels, return_counts=True)[1].max() / run.labels.size  # the majority-class guess
@@ -492,13 +506,13 @@ def _tsne_markdown(
 def tsne_scores_markdown(
     source: str | RunSource, env: str, runs: Sequence[tuple[str, str]], split: str = "test", random_state: int = 0
 ) -> str:
-    """What `render_tsne_runs` writes to ``tsne_<env>.md`` (the separation scores, beside the untrained encoder's
-    and the raw context's), from each run's `TSNE_ARTIFACT` alone and without drawing: the results page's Fig. 6
+    """What `render_tsne_runs` writes to ``tsne_<env>.md`` (the separation scores, beside those of the references
+    the latents hold), from each run's `TSNE_ARTIFACT` alone and without drawing: the results page's Fig. 6
     section. Deterministic in ``random_state``."""
     scored, skipped = _score_runs(as_source(source), runs, (TSNE_ARTIFACT,), split, random_state)
     if not scored:
         raise ReportInputError(f"no latents to score for {env}: " + "; ".join(skipped))
-    with_refs = [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
+    with_refs = _with_references(scored, split)
     return _tsne_markdown(env, split, scored, with_refs, TSNE_ARTIFACT, skipped, random_state)
 
 
@@ -522,7 +536,7 @@ def render_tsne_runs(
     skipped = [*skipped, *unscored]
     if not scored:
         raise ReportInputError(f"nothing to draw for {env}: " + "; ".join(skipped))
-    with_refs = [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
+    with_refs = _with_references(scored, split)
     untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
     panels = [  # stage 2: the pictures
         TsnePanel(run.title, embed(run.latents.z, random_state), run.labels, run.scores, untrained.get(run.title))

@@ -83,12 +83,17 @@ REFERENCE_WORDS = {
 """How the caption of `reference_table` describes each of `REFERENCES`."""
 
 
+def held_references(rows: Sequence[tuple[str, Latents]]) -> list[str]:
+    """The keys of `REFERENCES` that at least one of the (title, latents) rows holds, in `REFERENCES` order."""
+    return [key for key in REFERENCES if any(key in latents.references for _, latents in rows)]
+
+
 def reference_table(rows: Sequence[tuple[str, Latents]], seed: int = 0) -> tuple[str, dict[str, dict[str, float]]]:
     """Markdown table: per (title, latents) the silhouette / probe accuracy of the learned z beside the
     same scores of each of its `REFERENCES` that some row holds ("–" where a run has none; a reference no row
     holds, e.g. the context features a results record does not keep, gets no column); and the reference
     scores by title, keyed ``<reference>/<score>``. Labels are the task indices."""
-    present = [key for key in REFERENCES if any(key in latents.references for _, latents in rows)]
+    present = held_references(rows)
     header = ["Method", "learned z", *(REFERENCES[key] for key in present)]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     scores: dict[str, dict[str, float]] = {}

@@ -61,6 +61,17 @@ def iqm(scores: ArrayLike) -> float:
     return float(scipy_stats.trim_mean(np.asarray(scores, dtype=float), 0.25, axis=None))
 
 
+def _iqm_of_each(resamples: np.ndarray) -> np.ndarray:
+    """`iqm` of each resample [reps, ...] in one call: [reps]. Equal to the loop over resamples, bit for bit
+    (each row is partitioned and averaged as `iqm` does its one flattened array), and ~100x faster, which is
+    what makes a results page with a few thousand bootstrap draws per cell render in seconds."""
+    return scipy_stats.trim_mean(resamples.reshape(resamples.shape[0], -1), 0.25, axis=1)
+
+
+BATCHED: dict[Statistic, Callable[[np.ndarray], np.ndarray]] = {iqm: _iqm_of_each}
+"""A statistic's version over a stack of resamples [reps, R, T] -> [reps]; one not listed is looped."""
+
+
 def _stratified_resamples(score_matrix: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
     """reps resamples [reps, R, T] of score_matrix [R, T]: within each task (column), R runs
     drawn with replacement, independently across tasks (rliable's stratified bootstrap)."""
@@ -92,7 +103,9 @@ def stratified_bootstrap_ci(
     resamples of score_matrix [R, T] (runs resampled within each task). Returns (low, high)."""
     matrix = _as_score_matrix(score_matrix)
     resamples = _stratified_resamples(matrix, reps, np.random.default_rng(seed))
-    return _percentile_interval(np.array([statistic(sample) for sample in resamples]), alpha)
+    batched = BATCHED.get(statistic)
+    estimates = batched(resamples) if batched else np.array([statistic(sample) for sample in resamples])
+    return _percentile_interval(estimates, alpha)
 
 
 def probability_of_improvement(x: ArrayLike, y: ArrayLike) -> float:
@@ -105,9 +118,14 @@ def probability_of_improvement(x: ArrayLike, y: ArrayLike) -> float:
 
 
 def _probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
-    pairs_x, pairs_y = x[:, None, :], y[None, :, :]  # [Rx, 1, T] vs [1, Ry, T]
-    wins = (pairs_x > pairs_y).mean(axis=(0, 1)) + 0.5 * (pairs_x == pairs_y).mean(axis=(0, 1))  # [T]
-    return float(wins.mean())
+    return float(_probabilities_of_improvement(x[None], y[None])[0])
+
+
+def _probabilities_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) of each pair of stacked matrices x [B, Rx, T], y [B, Ry, T]: [B]."""
+    pairs_x, pairs_y = x[:, :, None, :], y[:, None, :, :]  # [B, Rx, 1, T] vs [B, 1, Ry, T]
+    wins = (pairs_x > pairs_y).mean(axis=(1, 2)) + 0.5 * (pairs_x == pairs_y).mean(axis=(1, 2))  # [B, T]
+    return wins.mean(axis=1)
 
 
 def probability_of_improvement_ci(
@@ -120,8 +138,7 @@ def probability_of_improvement_ci(
     rng = np.random.default_rng(seed)
     x_resamples = _stratified_resamples(_as_score_matrix(x), reps, rng)
     y_resamples = _stratified_resamples(_as_score_matrix(y), reps, rng)
-    estimates = np.array([_probability_of_improvement(xs, ys) for xs, ys in zip(x_resamples, y_resamples, strict=True)])
-    return _percentile_interval(estimates, alpha)
+    return _percentile_interval(_probabilities_of_improvement(x_resamples, y_resamples), alpha)
 
 
 def difference_of_means_ci(

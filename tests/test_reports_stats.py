@@ -9,6 +9,8 @@ from scipy.stats import mannwhitneyu
 
 from reports.errors import ReportInputError
 from reports.stats import (
+    BATCHED,
+    _stratified_resamples,
     iqm,
     mean_and_se,
     probability_of_improvement,
@@ -130,3 +132,22 @@ def test_score_matrix_raises_on_duplicate_and_missing_cells() -> None:
         score_matrix(missing[missing["seed"] == 0], "pearl", ["a", "c"], "eval/test/success_rate")
     with pytest.raises(ReportInputError, match="no runs"):
         score_matrix(missing, "ccm", ["a"], "eval/test/success_rate")
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (2, 2), (2, 3), (3, 5), (5, 2)])
+def test_batched_iqm_equals_iqm_of_each_resample_bit_for_bit(shape: tuple[int, int]) -> None:
+    # Ties and odd entry counts: the batched IQM must drop and average exactly what iqm() does per sample.
+    scores = np.round(np.random.default_rng(sum(shape)).uniform(0, 1, size=shape), 1)
+    resamples = _stratified_resamples(scores, 400, np.random.default_rng(2))
+    assert BATCHED[iqm](resamples).tolist() == [iqm(sample) for sample in resamples]
+    looped = stratified_bootstrap_ci(scores, lambda sample: iqm(sample), reps=400, seed=2)  # not in BATCHED
+    assert stratified_bootstrap_ci(scores, iqm, reps=400, seed=2) == looped
+
+
+def test_probability_of_improvement_ci_is_the_percentile_interval_of_each_resampled_pair() -> None:
+    x = np.array([[1.0, 0.0], [3.0, 0.0], [5.0, 4.0]])
+    y = np.array([[2.0, 1.0], [3.0, 1.0]])
+    rng = np.random.default_rng(4)
+    xs, ys = _stratified_resamples(x, 300, rng), _stratified_resamples(y, 300, rng)  # x's draws first
+    each = [probability_of_improvement(a, b) for a, b in zip(xs, ys, strict=True)]
+    assert probability_of_improvement_ci(x, y, reps=300, seed=4) == tuple(np.percentile(each, [2.5, 97.5]))

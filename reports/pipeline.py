@@ -382,13 +382,6 @@ def render_tsne(
     return files
 
 
-def _untrained_scores(latents: Latents, random_state: int) -> dict[str, float] | None:
-    """`separation_scores` of the untrained encoder's latents on the rows of ``latents`` (None without them)."""
-    if "z_untrained" not in latents.references:
-        return None
-    return separation_scores(latents.references["z_untrained"], latents.task_index, random_state)
-
-
 def _tsne_caption(env: str, split: str, panels: Sequence[TsnePanel]) -> str:
     """The t-SNE figure's caption: what a point and a colour are, how many of them, what the titles' scores are."""
     counts = sorted({panel.labels.size for panel in panels})
@@ -469,12 +462,34 @@ def _with_references(scored: Sequence[_ScoredLatents], split: str) -> list[tuple
     return [(run.title, run.latents) for run in scored if run.latents.references and split != "all"]
 
 
+def _reference_scores(
+    scored: Sequence[_ScoredLatents], with_refs: Sequence[tuple[str, Latents]], random_state: int
+) -> tuple[str, dict[str, dict[str, float]]] | None:
+    """Stage 2 of `render_tsne_runs`: `reference_table` of the runs whose latents hold references (None without
+    any), reusing their learned scores from stage 1."""
+    if not with_refs:
+        return None
+    return reference_table(with_refs, random_state, learned={run.title: run.scores for run in scored})
+
+
+def _untrained_scores(reference: tuple[str, dict[str, dict[str, float]]] | None) -> dict[str, dict[str, float]]:
+    """The untrained encoder's `separation_scores` by title, read from `_reference_scores` (runs without
+    ``z_untrained`` are left out)."""
+    by_title = reference[1] if reference else {}
+    prefix = "z_untrained/"
+    return {
+        title: {key[len(prefix) :]: value for key, value in scores.items() if key.startswith(prefix)}
+        for title, scores in by_title.items()
+        if any(key.startswith(prefix) for key in scores)
+    }
+
+
 def _tsne_markdown(
     env: str, split: str, scored: Sequence[_ScoredLatents], with_refs: Sequence[tuple[str, Latents]],
-    artifact: str, skipped: Sequence[str], random_state: int,
+    artifact: str, skipped: Sequence[str], reference: tuple[str, dict[str, dict[str, float]]] | None,
 ) -> str:  # fmt: skip
-    """Stage 3 of `render_tsne_runs`: ``tsne_<env>.md``, the separation scores of each run beside chance, the
-    skipped runs, and the reference table where the latents hold references."""
+    """Stage 4 of `render_tsne_runs`: ``tsne_<env>.md``, the separation scores of each run beside chance, the
+    skipped runs, and the reference table (`_reference_scores`) where the latents hold references."""
     held = [REFERENCES[key] for key in held_references(with_refs)]
     rows = []
     for run in scored:
@@ -498,8 +513,8 @@ def _tsne_markdown(
         ),
         *(f"- skipped {line}" for line in skipped),
     ]
-    if with_refs:
-        markdown += ["", reference_table(with_refs, random_state)[0]]
+    if reference:
+        markdown += ["", reference[0]]
     return "\n".join(markdown) + "\n"
 
 
@@ -513,7 +528,8 @@ def tsne_scores_markdown(
     if not scored:
         raise ReportInputError(f"no latents to score for {env}: " + "; ".join(skipped))
     with_refs = _with_references(scored, split)
-    return _tsne_markdown(env, split, scored, with_refs, TSNE_ARTIFACT, skipped, random_state)
+    reference = _reference_scores(scored, with_refs, random_state)
+    return _tsne_markdown(env, split, scored, with_refs, TSNE_ARTIFACT, skipped, reference)
 
 
 def render_tsne_runs(
@@ -537,15 +553,16 @@ def render_tsne_runs(
     if not scored:
         raise ReportInputError(f"nothing to draw for {env}: " + "; ".join(skipped))
     with_refs = _with_references(scored, split)
-    untrained = {title: _untrained_scores(latents, random_state) for title, latents in with_refs}
-    panels = [  # stage 2: the pictures
+    reference = _reference_scores(scored, with_refs, random_state)
+    untrained = _untrained_scores(reference)
+    panels = [  # stage 3: the pictures
         TsnePanel(run.title, embed(run.latents.z, random_state), run.labels, run.scores, untrained.get(run.title))
         for run in scored
     ]
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"tsne_{env}"
     figure = plot_tsne(panels, f"t-SNE of latent contexts, {env_label(env)} ({split} tasks)")
-    markdown = _tsne_markdown(env, split, scored, with_refs, " or ".join(names), skipped, random_state)
+    markdown = _tsne_markdown(env, split, scored, with_refs, " or ".join(names), skipped, reference)
     files = {
         **save_figure(figure, out_dir, stem),
         f"{stem}.md": _write(out_dir / f"{stem}.md", markdown),

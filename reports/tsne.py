@@ -9,7 +9,7 @@ predicting task identity.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -88,17 +88,20 @@ def held_references(rows: Sequence[tuple[str, Latents]]) -> list[str]:
     return [key for key in REFERENCES if any(key in latents.references for _, latents in rows)]
 
 
-def reference_table(rows: Sequence[tuple[str, Latents]], seed: int = 0) -> tuple[str, dict[str, dict[str, float]]]:
+def reference_table(
+    rows: Sequence[tuple[str, Latents]], seed: int = 0, learned: Mapping[str, dict[str, float]] | None = None
+) -> tuple[str, dict[str, dict[str, float]]]:
     """Markdown table: per (title, latents) the silhouette / probe accuracy of the learned z beside the
     same scores of each of its `REFERENCES` that some row holds ("–" where a run has none; a reference no row
     holds, e.g. the context features a results record does not keep, gets no column); and the reference
-    scores by title, keyed ``<reference>/<score>``. Labels are the task indices."""
+    scores by title, keyed ``<reference>/<score>``. Labels are the task indices. ``learned``: the learned z's
+    `separation_scores` by title where the caller has them already (computed here for the others)."""
     present = held_references(rows)
     header = ["Method", "learned z", *(REFERENCES[key] for key in present)]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     scores: dict[str, dict[str, float]] = {}
     for title, latents in rows:
-        own = separation_scores(latents.z, latents.task_index, seed)
+        own = (learned or {}).get(title) or separation_scores(latents.z, latents.task_index, seed)
         cells, scores[title] = [f"{own['silhouette']:.2f} / {own['probe_accuracy']:.2f}"], {}
         for key in present:
             if key not in latents.references:

@@ -86,6 +86,9 @@ def test_context_features_average_the_exploration_episodes_and_reference_table_s
     text, _ = reference_table([("A", latents)])
     assert text.splitlines()[0] == "| Method | learned z | untrained encoder |"
     assert "raw context" not in text and text.endswith("the difference from that reference.")
+    # learned scores the caller has already are printed as given, not recomputed; the references still are
+    text, again = reference_table([("A", latents)], learned={"A": {"silhouette": 0.5, "probe_accuracy": 0.25}})
+    assert text.splitlines()[2].startswith("| A | 0.50 / 0.25 | ") and again == {"A": scores["A"]}
 
 
 def test_the_tsne_study_defaults_to_a_task_whose_goal_is_hidden_and_to_two_trials_at_smoke() -> None:

@@ -16,6 +16,13 @@ torch.use_deterministic_algorithms(True)
 os.environ.setdefault("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "false")
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Learning tests first (stable, so each keeps its order): with ``-n 2`` the few multi-minute tests start
+    at once and the short ones fill in behind them, instead of one long test starting last on one worker while
+    the other idles (longest-first scheduling). Every worker sorts the same collection the same way."""
+    items.sort(key=lambda item: item.get_closest_marker("learning") is None)
+
+
 @pytest.fixture(scope="session")
 def _mlflow_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from mlflow.tracking import MlflowClient

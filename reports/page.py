@@ -1,6 +1,7 @@
 """``docs/results.md`` from the results dataset: ``python -m reports page`` (``nox -s results_page``).
 
-Per budget: which cells have runs (the coverage), Table 1 in its blocks, the adaptation gain, the aggregates, the
+Per budget: which cells have runs (the coverage), Table 1 in its blocks (and how many scored episodes one run's
+success rate is a share of: `scoring_note`), the adaptation gain, the aggregates, the
 L_CARD ablation where it ran, the latent-context separation scores (Fig. 6) of the embedded runs, one
 learning-curve table per task (mean test score over seeds at each evaluation), each run's end-of-run hints and
 the list of runs with their config hashes, commits, CPU model and times; at the end, for comparison, the paper's
@@ -11,9 +12,11 @@ Deterministic (bootstraps seeded), so the committed page can be checked against 
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from reports.collect import metric_key
@@ -24,6 +27,8 @@ from reports.labels import (
     PAPER_ENV_ORDER,
     PAPER_METHOD_ORDER,
     REFERENCE_METHODS,
+    SUCCESS_SUITES,
+    SUITE_LABELS,
     TABLE_BLOCKS,
     env_label,
     method_label,
@@ -137,6 +142,49 @@ HINTS_CAPTION = (
 )
 
 
+def scored_test_episodes(record: dict) -> int | None:
+    """How many meta-test episodes one evaluation of a success-rate run scores (its test success rate is their
+    share): test tasks (``suite.ml1_num_test_tasks``, capped by ``protocol.max_test_tasks``) × ``num_trials`` ×
+    ``num_scored_episodes``, from the record's config; None where the config lacks one of them."""
+    config = record.get("config") or {}
+    suite, protocol = config.get("suite") or {}, config.get("protocol") or {}
+    try:
+        tasks = int(suite["ml1_num_test_tasks"])
+        cap = protocol.get("max_test_tasks")
+        tasks = min(tasks, int(cap)) if cap is not None else tasks
+        return tasks * protocol["num_trials"] * protocol["num_scored_episodes"]
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def scoring_note(records: dict[str, dict], runs: pd.DataFrame) -> str | None:
+    """What one run's test success rate is a share of, and the sampling noise that alone puts on one run's cell
+    (binomial, largest at 50 %); None without success-rate runs."""
+    counts = Counter(
+        scored_test_episodes(records[r]) for r, suite in zip(runs["run_id"], runs["suite"], strict=True)
+        if suite in SUCCESS_SUITES
+    )  # fmt: skip
+    if not counts:
+        return None
+    known = sorted(n for n in counts if n)
+    if not known:
+        return "The records do not say how many test episodes an evaluation scores."
+    ml1 = SUITE_LABELS["metaworld-ml1"]
+    if len(known) == 1:
+        n = known[0]
+        return (
+            f"On {ml1}, each run's test success rate is the share of {n} scored meta-test episodes at that"
+            " evaluation (test tasks × trials × scored episodes, from the records' configs): one episode moves a"
+            f" run's rate by {100 / n:.0f} points, and its binomial standard error alone is up to"
+            f" {50 / np.sqrt(n):.1f} points (at 50 %), before any difference between seeds."
+        )
+    spread = ", ".join(f"{n} ({counts[n]} run{'s' * (counts[n] != 1)})" for n in known)
+    return (
+        f"On {ml1}, a run's test success rate is the share of its scored meta-test episodes at that evaluation:"
+        f" {spread}; the binomial standard error of one run's rate alone is up to 50/√N points (at 50 %)."
+    )
+
+
 def coverage_table(runs: pd.DataFrame) -> str:
     """The seeds each (task, method) cell has, over every task of Table 1's blocks and every method of the paper
     and the reference rows, so the page says which cells are still missing (a table shows only tasks with runs).
@@ -194,6 +242,7 @@ def _budget_section(source: ResultsSource, runs: pd.DataFrame, budget: str) -> s
         coverage_table(runs),
         "### Table 1",
         _blocks(runs, lambda frame, envs: build_table1(frame, envs, label="tab:table1")),
+        *filter(None, [scoring_note(records, runs)]),
         "### Adaptation gain",
         _blocks(runs, build_adaptation_gain),
     ]

@@ -519,7 +519,7 @@ def _print_finished(prefix: str, cfg: Any, out: Any, uri: str) -> None:
     print(f"{prefix}finished: MLflow run {out.run_id} in {uri}")
     for k, v in sorted(summary.items()):
         print(f"  {k} = {v:.4f}")
-    for hint in _hints(uri, out.run_id, out.metrics):
+    for hint in _hints(uri, out.run_id, out.metrics, cfg):
         smoke = cfg.budget == "smoke"
         expected = "; expected at the smoke budget, which only checks that everything runs" if smoke else ""
         print(f"{prefix}hint: {hint} (docs/metrics.md, Diagnostics{expected})")
@@ -539,13 +539,15 @@ def _publish(prefix: str, uri: str, run_id: str, root: Path) -> bool:
     return True
 
 
-def _hints(uri: str, run_id: str, metrics: dict[str, float]) -> list[str]:
-    """The end-of-run hints (`reports.hints.run_hints`, docs/metrics.md, Diagnostics) from the run's last metrics
-    and its history in the store."""
+def _hints(uri: str, run_id: str, metrics: dict[str, float], cfg: Any) -> list[str]:
+    """The end-of-run hints (`reports.hints.run_hints`, docs/metrics.md, Diagnostics) from the run's last metrics,
+    its history in the store and its config."""
+    import dataclasses
+
     from harness.store.tracking import metric_history
     from harness.studies.report import run_hints
 
-    return run_hints(metrics, lambda key: metric_history(uri, run_id, key))
+    return run_hints(metrics, lambda key: metric_history(uri, run_id, key), dataclasses.asdict(cfg))
 
 
 def _list() -> str:

@@ -8,6 +8,7 @@ Pure functions: `verdict` reads the last iteration's metrics, the others a metri
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,29 @@ def verdict(metrics: Mapping[str, float], replay_returns: History = ()) -> str |
     return "; ".join(hints) if hints else None
 
 
-def collapse_hint(history: History) -> str | None:
+def scored_test_episodes(config: Mapping[str, Any]) -> int | None:
+    """How many meta-test episodes one evaluation scores, from a run's config (a results record's ``config``,
+    or ``dataclasses.asdict`` of a `RunConfig`): test tasks (``suite.ml1_num_test_tasks``, capped by
+    ``protocol.max_test_tasks``) × ``num_trials`` × ``num_scored_episodes``; an ML1 test success rate is the
+    share of them that succeeded. None where the config lacks one of them."""
+    suite, protocol = config.get("suite") or {}, config.get("protocol") or {}
+    try:
+        tasks = int(suite["ml1_num_test_tasks"])
+        cap = protocol.get("max_test_tasks")
+        tasks = min(tasks, int(cap)) if cap is not None else tasks
+        return tasks * int(protocol["num_trials"]) * int(protocol["num_scored_episodes"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+COLLAPSE_NOISE_SE = 2.0
+"""With the episodes per evaluation known, `collapse_hint` also wants the fall to exceed this many binomial
+standard errors. At small (10 episodes per evaluation, b4e4adf) it keeps MetaCARD plate-slide seed 0 (1.00 → 0.40,
+2 SE = 0.38), PEARL plate-slide seed 0 (0.60 → 0.15, 0.35) and sac reach seed 1 (0.60 → 0.00, 0.31) and drops the
+three reach runs that fell from 0.50 to 0.20-0.25 (2 SE = 0.36-0.37): 2.5 of 10 episodes, within the noise."""
+
+
+def collapse_hint(history: History, episodes: int | None = None) -> str | None:
     """A one-line hint when the test-success curve rose and then fell back, else None.
 
     ``history`` is the run's (env step, success rate) evaluations in order. Flagged when the best
@@ -51,6 +74,9 @@ def collapse_hint(history: History) -> str | None:
     figure a Table 1 cell reads) is at most half of it: the run learned the task and lost it, which the
     last iteration's diagnostics alone (`verdict`) cannot show. Measured on PEARL faucet-close at
     small (3fa78f5d59acd879, docs/budgets.md): 1.0 at 45k env steps, 0.05 over the last two evaluations.
+    ``episodes`` (`scored_test_episodes`), where known: the fall must also exceed `COLLAPSE_NOISE_SE` standard
+    errors of the difference between one evaluation's rate and the mean of two, ``sqrt(p (1 - p) · 1.5 / n)``
+    at the pooled rate p: with 10 episodes per evaluation a best of 0.5 is often luck.
     """
     if len(history) < 3:
         return None
@@ -59,6 +85,10 @@ def collapse_hint(history: History) -> str | None:
     end = float(np.mean(values[-2:]))
     if values[best] < 0.5 or best >= len(values) - 2 or end > values[best] / 2:
         return None
+    if episodes:
+        pooled = (values[best] + 2 * end) / 3
+        if values[best] - end <= COLLAPSE_NOISE_SE * np.sqrt(pooled * (1 - pooled) * 1.5 / episodes):
+            return None
     return (
         f"test success fell from {values[best]:.2f} at {history[best][0]:,} env steps to {end:.2f}"
         " over the last two evaluations (learned, then lost)"
@@ -166,14 +196,17 @@ def flat_return_hint(returns: History) -> str | None:
     )
 
 
-def run_hints(metrics: Mapping[str, float], history: Callable[[str], History]) -> list[str]:
+def run_hints(
+    metrics: Mapping[str, float], history: Callable[[str], History], episodes: int | None = None
+) -> list[str]:
     """Every hint that fires for a run: ``metrics`` its last values, ``history(key)`` a metric's history (empty
-    where the run never logged it)."""
+    where the run never logged it), ``episodes`` the meta-test episodes an evaluation scores, where known
+    (`scored_test_episodes`)."""
     hints = [verdict(metrics, history("diag/replay_return"))]
     if "eval/test/success_rate" in metrics:
         success = history("eval/test/success_rate")
         progress = (history(f"eval/test/{k}") for k in ("min_obj_to_target", "max_near_object"))
-        hints += [collapse_hint(success), no_success_hint(success, *progress)]
+        hints += [collapse_hint(success, episodes), no_success_hint(success, *progress)]
     elif "eval/test/return" in metrics:
         hints.append(flat_return_hint(history("eval/test/return")))
     if "train/q_mean" in metrics:

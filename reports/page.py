@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from reports.collect import metric_key
-from reports.hints import run_hints
+from reports.hints import run_hints, scored_test_episodes
 from reports.labels import (
     DEFAULT_INTERVAL,
     DEFAULT_VARIANT,
@@ -128,7 +128,8 @@ def hint_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
         record = records[run["run_id"]]
         last = {key: final_value(record, key) for key in record["evaluations"]["metrics"]}
         who = f"{env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']}"
-        for hint in run_hints(last, lambda key, record=record: history(record, key)):
+        episodes = scored_test_episodes(record.get("config") or {})
+        for hint in run_hints(last, lambda key, record=record: history(record, key), episodes):
             lines.append(f"| {who} | {hint} |")
     if len(lines) == 2:
         return "No run gets a hint.\n"
@@ -142,28 +143,11 @@ HINTS_CAPTION = (
 )
 
 
-def scored_test_episodes(record: dict) -> int | None:
-    """How many meta-test episodes one evaluation of a success-rate run scores (its test success rate is their
-    share): test tasks (``suite.ml1_num_test_tasks``, capped by ``protocol.max_test_tasks``) × ``num_trials`` ×
-    ``num_scored_episodes``, from the record's config; None where the config lacks one of them."""
-    config = record.get("config") or {}
-    suite, protocol = config.get("suite") or {}, config.get("protocol") or {}
-    try:
-        tasks = int(suite["ml1_num_test_tasks"])
-        cap = protocol.get("max_test_tasks")
-        tasks = min(tasks, int(cap)) if cap is not None else tasks
-        return tasks * protocol["num_trials"] * protocol["num_scored_episodes"]
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
 def scoring_note(records: dict[str, dict], runs: pd.DataFrame) -> str | None:
     """What one run's test success rate is a share of, and the sampling noise that alone puts on one run's cell
     (binomial, largest at 50 %); None without success-rate runs."""
-    counts = Counter(
-        scored_test_episodes(records[r]) for r, suite in zip(runs["run_id"], runs["suite"], strict=True)
-        if suite in SUCCESS_SUITES
-    )  # fmt: skip
+    success_runs = runs.loc[runs["suite"].isin(SUCCESS_SUITES), "run_id"]
+    counts = Counter(scored_test_episodes(records[r].get("config") or {}) for r in success_runs)
     if not counts:
         return None
     known = sorted(n for n in counts if n)

@@ -96,6 +96,18 @@ def test_collapse_hint_flags_a_learned_then_lost_success_curve() -> None:
     assert collapse_hint(_curve([1.0, 0.0])) is None  # too short to call
 
 
+def test_collapse_hint_with_the_episodes_per_evaluation_wants_a_fall_beyond_two_binomial_standard_errors() -> None:
+    # 10 episodes: 1.0 -> 0.4 (pooled 0.6, 2 SE = 2 sqrt(0.24 * 1.5 / 10) = 0.379) is a collapse; 0.5 -> 0.25
+    # (pooled 1/3, 2 SE = 0.365) is 2.5 episodes of 10, within the noise (reach at small, 3 of 6 hints)
+    fell = "over the last two evaluations (learned, then lost)"
+    assert collapse_hint(_curve([0.0, 1.0, 0.5, 0.3]), episodes=10).endswith(fell)
+    assert collapse_hint(_curve([0.0, 0.5, 0.3, 0.2]), episodes=10) is None
+    assert collapse_hint(_curve([0.0, 0.5, 0.3, 0.2])).endswith(fell)  # episodes unknown: the shape alone
+    assert collapse_hint(_curve([0.0, 0.5, 0.3, 0.2]), episodes=40).endswith(fell)  # 2 SE = 0.18 at 40
+    assert collapse_hint(_curve([0.0, 0.6, 0.3, 0.3]), episodes=10) is None  # 0.6 -> 0.3: 2 SE = 0.38
+    assert collapse_hint(_curve([0.0, 0.6, 0.0, 0.0]), episodes=10).endswith(fell)  # 0.6 -> 0: 2 SE = 0.31
+
+
 def test_metric_history_reads_a_finished_runs_curve_in_step_order(mlflow_uri: str) -> None:
     client, experiment_id = open_experiment(mlflow_uri, "history")
     run_id = client.create_run(experiment_id).info.run_id

@@ -60,12 +60,14 @@ def read_record(path: Path) -> dict[str, Any]:
     return read(path)
 
 
-def run_hints(metrics: Mapping[str, float], history: Any) -> list[str]:
+def run_hints(metrics: Mapping[str, float], history: Any, config: Mapping[str, Any]) -> list[str]:
     """The end-of-run hints (`reports.hints.run_hints`): ``metrics`` the run's last values, ``history(key)`` a
-    metric's (env step, value) history."""
+    metric's (env step, value) history, ``config`` the run's config as a dict (how many test episodes an
+    evaluation scores)."""
     from reports.hints import run_hints as hints
+    from reports.hints import scored_test_episodes
 
-    return hints(metrics, history)
+    return hints(metrics, history, scored_test_episodes(config))
 
 
 def store_record(uri: str, run_id: str) -> dict[str, Any]:

@@ -505,7 +505,8 @@ def _tsne_markdown(
         "",
         f"Separation of task identity in the latent space, {env_label(env)} ({split} tasks): silhouette "
         "(Euclidean, [-1, 1]) and cross-validated logistic-regression probe accuracy, next to the accuracy "
-        "of always guessing the most frequent task. On ML1 even untrained encoders separate the tasks well: "
+        "of always guessing the most frequent task. An untrained encoder's latents are a fixed random function of "
+        "the context and can already tell tasks apart: "
         + (
             f"the table below puts the same scores of the {' and of the '.join(held)} beside the learned ones."
             if with_refs

@@ -70,9 +70,9 @@ def collapse_hint(history: History, episodes: int | None = None) -> str | None:
     """A one-line hint when the test-success curve rose and then fell back, else None.
 
     ``history`` is the run's (env step, success rate) evaluations in order. Flagged when the best
-    evaluation reached at least 0.5, came before the last two, and the mean of the last two (the
-    figure a Table 1 cell reads) is at most half of it: the run learned the task and lost it, which the
-    last iteration's diagnostics alone (`verdict`) cannot show. Measured on PEARL faucet-close at
+    evaluation reached at least 0.5, came before the last two, and the mean of the last two (a Table 1 cell
+    reads the last, or the last two with ``--final-window 2``) is at most half of it: the run learned the task
+    and lost it, which the last iteration's diagnostics alone (`verdict`) cannot show. Measured on PEARL faucet-close at
     small (3fa78f5d59acd879, docs/budgets.md): 1.0 at 45k env steps, 0.05 over the last two evaluations.
     ``episodes`` (`scored_test_episodes`), where known: the fall must also exceed `COLLAPSE_NOISE_SE` standard
     errors of the difference between one evaluation's rate and the mean of two, ``sqrt(p (1 - p) · 1.5 / n)``

@@ -460,6 +460,9 @@ def _iqm_columns(
                 column.append(Cell(MISSING))
                 continue
             point = iqm(matrix)
+            if matrix.shape[0] == 1:  # one seed a task: every resample is the matrix itself
+                column.append(Cell(f"{point:.{decimals}f} (n=1)", point))
+                continue
             low, high = stratified_bootstrap_ci(matrix, iqm, reps, alpha, seed)
             column.append(Cell(_interval_text(point, low, high, decimals), point))
         columns.append(_mark_meta_rl(column, row_keys, decimals))
@@ -486,8 +489,12 @@ def _improvement_columns(
             if x is None or y is None or (method, variant) == reference:
                 column.append(Cell(MISSING))
                 continue
+            point = probability_of_improvement(x, y)
+            if x.shape[0] == 1 and y.shape[0] == 1:  # one seed each: a zero-width interval would claim certainty
+                column.append(Cell(f"{point:.{decimals}f} (n=1)"))
+                continue
             low, high = probability_of_improvement_ci(x, y, reps, alpha, seed)
-            column.append(Cell(_interval_text(probability_of_improvement(x, y), low, high, decimals)))
+            column.append(Cell(_interval_text(point, low, high, decimals)))
         columns.append(column)
     return columns
 
@@ -500,5 +507,6 @@ def _aggregate_caption(
         f"Aggregate over {', '.join(env_label(env) for env in envs)}{final_words(final_window)}: interquartile"
         " mean over seeds × envs "
         f"and probability of improvement (rliable), each with a {confidence} stratified-bootstrap "
-        f"percentile CI ({reps} resamples, seed {seed}); {tie_rule(decimals).replace('mean', 'IQM')}."
+        f"percentile CI ({reps} resamples, seed {seed}; none where the score matrices hold one seed, marked"
+        f" (n=1): every resample would be the same); {tie_rule(decimals).replace('mean', 'IQM')}."
     )

@@ -518,3 +518,19 @@ def test_inference_gap_interval_is_clipped_to_the_widest_difference_of_success_r
     assert high > 100.0  # 50 + t(0.975, 2) · √800 ≈ 171.7: wider than any difference of success rates
     assert _difference_cell(sac, oracle, 2, bound=100.0).text == f"50.00 [{low:.2f}, 100.00]"
     assert _difference_cell(sac, oracle, 2).text == f"50.00 [{low:.2f}, {high:.2f}]"  # returns: unbounded
+
+
+def test_an_aggregate_over_one_seed_shows_no_zero_width_interval() -> None:
+    # one seed each: every stratified resample is the matrix itself, so [x, x] would claim certainty
+    one = build_aggregate(_one_env_frame({"pearl": [0.4], "metacard": [0.7], "sac": [0.9]}), reps=50)
+    iqm_test = one.groups.index("IQM success rate (%)") * 2 + 1
+    poi_test = one.groups.index("P(MetaCARD > row)") * 2 + 1
+    rows = {row.label: row for row in one.rows}
+    assert rows["PEARL"].cells[iqm_test].text == "40.00 (n=1)" and rows["MetaCARD"].cells[iqm_test].best
+    assert rows["PEARL"].cells[poi_test].text == "1.00 (n=1)" and rows["SAC (memoryless)"].cells[poi_test].text == (
+        "0.00 (n=1)"
+    )
+    assert "none where the score matrices hold one seed" in one.caption
+    # two seeds: intervals again (PEARL 0.4 and 0.6: resamples give 40, 50 or 60)
+    two = build_aggregate(_one_env_frame({"pearl": [0.4, 0.6], "metacard": [0.7, 0.7]}), reps=200)
+    assert {row.label: row for row in two.rows}["PEARL"].cells[iqm_test].text == "50.00 [40.00, 60.00]"

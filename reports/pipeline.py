@@ -216,8 +216,9 @@ def render_all(
     final_window: int = 1,
 ) -> dict[str, Path]:
     """Write every table and figure the selected runs support into ``out_dir``:
-    ``table1.{md,tex,html}``; ``aggregate.md`` (one section per success-scored suite, one per
-    env of a return-scored suite: returns of different envs are not comparable);
+    ``table1.{md,tex,html}``; ``aggregate.md`` (one section per success-scored suite; for a return-scored
+    suite the probability of improvement over all its envs, then one section per env: returns of different
+    envs are not comparable);
     ``curves_<suite>.{pdf,png}`` per suite (``curves_ml1``, ``curves_mujoco``, ...);
     ``ablation.{pdf,png}`` when MetaCARD has runs of its default and another variant on one
     env (``_ablation_variants``), with ``ablation.md``, each variant's difference from the default
@@ -261,8 +262,9 @@ def aggregate_markdown(
     final_window: int = 1,
 ) -> str | None:
     """``aggregate.md``: one section per block of Table 1 (`table_blocks`) of a success-scored suite (the ML1
-    tasks apart from the ML1 controls), one per env of a return-scored suite (returns of different envs are not
-    comparable); None without runs."""
+    tasks apart from the ML1 controls); for a return-scored suite of several envs where MetaCARD ran, first the
+    probability of improvement over all of them (scale-free), then one section per env (returns of different envs
+    are not comparable); None without runs."""
     sections = []
     order = [*method_order, *(m for m in REFERENCE_METHODS if m not in method_order)]
     for suite in ordered(runs["suite"], tuple(SUITE_SHORT_NAMES)):
@@ -271,7 +273,11 @@ def aggregate_markdown(
             groups = table_blocks(suite_runs, envs)
         else:
             suite_envs = [env for env in envs if env in set(suite_runs["env"])] if envs else None
-            groups = [(env_label(env), [env]) for env in (suite_envs or ordered(suite_runs["env"], ()))]
+            every = suite_envs or ordered(suite_runs["env"], PAPER_ENV_ORDER)
+            groups = [(env_label(env), [env]) for env in every]
+            reference = set(zip(suite_runs["method"], suite_runs["variant"], strict=True))
+            if len(every) > 1 and ("metacard", DEFAULT_VARIANT) in reference:
+                groups.insert(0, (f"{suite_label(suite)}, all tasks", list(every)))
         for title, group_envs in groups:
             aggregate = build_aggregate(suite_runs, group_envs, order, reps=reps, seed=seed, final_window=final_window)
             sections.append(f"## {title}\n\n{to_markdown(aggregate)}")

@@ -351,9 +351,10 @@ def build_aggregate(
     matrix with a stratified-bootstrap (1 - alpha) CI, and the probability that
     ``reference`` improves on it, with its CI, for Train and Test.
 
-    All envs must share one score; returns of several envs are refused (not comparable
-    without normalisation). A row's matrix holds the seeds it finished on every env; a note
-    names the runs it left out, and a row with no such seed shows ``MISSING`` with a note
+    All envs must share one score. Returns of several envs get no IQM (raw returns of different tasks are not
+    comparable without normalisation), only the probability of improvement, which ranks runs within each task
+    and so pools tasks of any scale; it needs ``reference`` runs. A row's matrix holds the seeds it finished on
+    every env; a note names the runs it left out, and a row with no such seed shows ``MISSING`` with a note
     saying why. Without ``reference`` runs the probability columns are left out.
     ``final_window``: as in `build_table1` (for the caption; ``frame`` already holds the scores).
     """
@@ -363,9 +364,15 @@ def build_aggregate(
     require_unique_cells(frame)
     row_keys = ordered_rows(zip(frame["method"], frame["variant"], strict=True), method_order)
     with_reference = reference in row_keys
+    pooled_returns = spec.metric == "return" and len(envs) > 1
+    if pooled_returns and not with_reference:
+        raise ReportInputError(
+            f"returns of {envs} are not comparable across envs: an aggregate of several needs"
+            f" {method_label(*reference)} runs for the probability of improvement (or aggregate one env at a time)"
+        )
     matrices, notes = _score_matrices(frame, envs, spec, row_keys)
-    columns = _iqm_columns(matrices, row_keys, reps, alpha, seed, decimals)
-    groups = [f"IQM {spec.unit}"]
+    columns = [] if pooled_returns else _iqm_columns(matrices, row_keys, reps, alpha, seed, decimals)
+    groups = [] if pooled_returns else [f"IQM {spec.unit}"]
     if with_reference:
         columns += _improvement_columns(matrices, row_keys, reference, reps, alpha, seed, decimals)
         groups.append(f"P({method_label(*reference)} > row)")
@@ -373,8 +380,11 @@ def build_aggregate(
         Row(method_label(method, variant), tuple(column[r] for column in columns))
         for r, (method, variant) in enumerate(row_keys)
     )
+    caption = _aggregate_caption(envs, reps, alpha, seed, decimals, final_window)
+    if pooled_returns:
+        caption = _pooled_returns_caption(envs, reference, reps, alpha, seed, final_window)
     return Table(
-        caption=_aggregate_caption(envs, reps, alpha, seed, decimals, final_window),
+        caption=caption,
         label="tab:aggregate-" + "-".join(envs),
         row_header="Method",
         groups=tuple(groups),
@@ -394,8 +404,6 @@ def _aggregate_score(frame: pd.DataFrame, envs: Sequence[str]) -> ScoreSpec:
     if len(specs) != 1:
         raise ReportInputError(f"envs {envs} are scored differently; aggregate one suite at a time")
     (spec,) = specs
-    if spec.metric == "return" and len(envs) > 1:
-        raise ReportInputError(f"returns of {envs} are not comparable across envs; aggregate one env at a time")
     return spec
 
 
@@ -497,6 +505,20 @@ def _improvement_columns(
             column.append(Cell(_interval_text(point, low, high, decimals)))
         columns.append(column)
     return columns
+
+
+def _pooled_returns_caption(
+    envs: Sequence[str], reference: tuple[str, str], reps: int, alpha: float, seed: int, final_window: int = 1
+) -> str:
+    confidence = f"{100 * (1 - alpha):g}%"
+    return (
+        f"Probability of improvement over {', '.join(env_label(env) for env in envs)}{final_words(final_window)}:"
+        f" per task, the chance that a {method_label(*reference)} run's final return beats the row's (ties count"
+        " half), averaged over the tasks (rliable); it ranks runs within each task, so tasks of any return scale"
+        " pool, while an IQM of raw returns would not (no IQM column). With one seed a task it is the share of"
+        f" tasks {method_label(*reference)} wins, shown (n=1); else with a {confidence} stratified-bootstrap"
+        f" percentile CI ({reps} resamples, seed {seed})."
+    )
 
 
 def _aggregate_caption(

@@ -262,9 +262,37 @@ def test_aggregate_iqm_and_probability_of_improvement(runs) -> None:
     assert rows["MetaCARD"].cells[poi_test].text == MISSING
     assert rows["SFC"].cells[iqm_train].text == MISSING
     assert any(note.startswith("SFC: ") and "button-press/seed 0" in note for note in table.notes)
-    with pytest.raises(ReportInputError, match="not comparable"):
+    with pytest.raises(ReportInputError, match="not comparable"):  # several return envs, no MetaCARD to rank by
         two_envs = runs[runs["suite"] == "mujoco"].assign(env=lambda f: np.where(f["seed"] == 0, "ant-goal", f["env"]))
-        build_aggregate(two_envs)
+        build_aggregate(two_envs[two_envs["method"] != "metacard"])
+
+
+def _returns_frame(finals: dict[str, dict[str, list[float]]]) -> pd.DataFrame:
+    """A ``load_runs``-shaped frame of MuJoCo runs: finals[method][env] = the seeds' final returns."""
+    rows = [
+        {"run_id": f"{method}-{env}-{seed}", "method": method, "variant": "default", "env": env, "suite": "mujoco",
+         "seed": seed, "budget": "small", "eval/train/return": value, "eval/test/return": value,
+         "eval/train/success_rate": np.nan, "eval/test/success_rate": np.nan}
+        for method, by_env in finals.items() for env, values in by_env.items() for seed, value in enumerate(values)
+    ]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_an_aggregate_of_several_return_envs_pools_only_the_scale_free_probability_of_improvement() -> None:
+    # half-cheetah-dir: MetaCARD 500, 300 vs PEARL 400, 100 -> wins 500>400, 500>100, 300>100 of 4 pairs = 0.75;
+    # ant-goal (returns near -500): -520, -560 vs -540, -580 -> wins -520>-540, -520>-580, -560>-580 = 0.75
+    finals = {
+        "metacard": {"half-cheetah-dir": [500.0, 300.0], "ant-goal": [-520.0, -560.0]},
+        "pearl": {"half-cheetah-dir": [400.0, 100.0], "ant-goal": [-540.0, -580.0]},
+    }
+    table = build_aggregate(_returns_frame(finals), reps=200)
+    assert table.groups == ("P(MetaCARD > row)",)  # no IQM of raw returns across tasks
+    pearl = {row.label: row for row in table.rows}["PEARL"]
+    assert pearl.cells[1].text.startswith("0.75 [") and "tasks of any return scale pool" in table.caption
+    one_seed = {m: {env: v[:1] for env, v in by_env.items()} for m, by_env in finals.items()}  # 500>400, -520>-540
+    assert {r.label: r for r in build_aggregate(_returns_frame(one_seed)).rows}["PEARL"].cells[1].text == "1.00 (n=1)"
+    single = build_aggregate(_returns_frame(finals), envs=["ant-goal"], reps=200)  # one env: the IQM is back
+    assert single.groups == ("IQM average return", "P(MetaCARD > row)")
 
 
 def test_ablation_table_gives_the_default_and_each_variants_difference_with_its_interval(runs) -> None:

@@ -45,7 +45,7 @@ from reports.results import TSNE_ARTIFACT
 from reports.sources import RunSource, StoreSource
 from reports.stats import require_unique_cells
 from reports.style import band_caption, save_figure
-from reports.tables import build_adaptation_gain, build_aggregate, build_table1
+from reports.tables import AGGREGATE_REFERENCE, build_adaptation_gain, build_aggregate, build_table1
 from reports.tsne import (
     REFERENCES,
     Latents,
@@ -275,8 +275,8 @@ def aggregate_markdown(
             suite_envs = [env for env in envs if env in set(suite_runs["env"])] if envs else None
             every = suite_envs or ordered(suite_runs["env"], PAPER_ENV_ORDER)
             groups = [(env_label(env), [env]) for env in every]
-            reference = set(zip(suite_runs["method"], suite_runs["variant"], strict=True))
-            if len(every) > 1 and ("metacard", DEFAULT_VARIANT) in reference:
+            ran = set(zip(suite_runs["method"], suite_runs["variant"], strict=True))
+            if len(every) > 1 and AGGREGATE_REFERENCE in ran:
                 groups.insert(0, (f"{suite_label(suite)}, all tasks", list(every)))
         for title, group_envs in groups:
             aggregate = build_aggregate(suite_runs, group_envs, order, reps=reps, seed=seed, final_window=final_window)

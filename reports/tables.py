@@ -47,6 +47,7 @@ from reports.stats import (
 )
 
 __all__ = [
+    "AGGREGATE_REFERENCE",
     "build_adaptation_gain",
     "build_aggregate",
     "build_table1",
@@ -336,11 +337,15 @@ def _interval_text(point: float, low: float, high: float, decimals: int) -> str:
     return f"{point:.{decimals}f} [{low:.{decimals}f}, {high:.{decimals}f}]"
 
 
+AGGREGATE_REFERENCE: tuple[str, str] = ("metacard", DEFAULT_VARIANT)
+"""The (method, variant) whose probability of improving on each row the aggregate gives."""
+
+
 def build_aggregate(
     frame: pd.DataFrame,
     envs: Sequence[str] | None = None,
     method_order: Sequence[str] = PAPER_METHOD_ORDER,
-    reference: tuple[str, str] = ("metacard", DEFAULT_VARIANT),
+    reference: tuple[str, str] = AGGREGATE_REFERENCE,
     reps: int = 2000,
     alpha: float = 0.05,
     seed: int = 0,

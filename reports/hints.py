@@ -44,11 +44,14 @@ def verdict(metrics: Mapping[str, float], replay_returns: History = ()) -> str |
     return "; ".join(hints) if hints else None
 
 
-def scored_test_episodes(config: Mapping[str, Any]) -> int | None:
-    """How many meta-test episodes one evaluation scores, from a run's config (a results record's ``config``,
-    or ``dataclasses.asdict`` of a `RunConfig`): test tasks (``suite.ml1_num_test_tasks``, capped by
-    ``protocol.max_test_tasks``) × ``num_trials`` × ``num_scored_episodes``; an ML1 test success rate is the
-    share of them that succeeded. None where the config lacks one of them."""
+def scored_test_episodes(config: Mapping[str, Any], suite_tag: str) -> int | None:
+    """How many meta-test episodes one evaluation of an ML1 run scores, from its config (a results record's
+    ``config``, or ``dataclasses.asdict`` of a `RunConfig`) and suite tag: test tasks (``suite.ml1_num_test_tasks``,
+    capped by ``protocol.max_test_tasks``) × ``num_trials`` × ``num_scored_episodes``; its test success rate is the
+    share of them that succeeded. None for another suite (the toy suites' task counts are their own) or where the
+    config lacks one of them."""
+    if suite_tag != "metaworld-ml1":
+        return None
     suite, protocol = config.get("suite") or {}, config.get("protocol") or {}
     try:
         tasks = int(suite["ml1_num_test_tasks"])

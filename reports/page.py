@@ -128,7 +128,7 @@ def hint_table(records: dict[str, dict], runs: pd.DataFrame) -> str:
         record = records[run["run_id"]]
         last = {key: final_value(record, key) for key in record["evaluations"]["metrics"]}
         who = f"{env_label(run['env'])} | {method_label(run['method'], run['variant'])} | {run['seed']}"
-        episodes = scored_test_episodes(record.get("config") or {})
+        episodes = scored_test_episodes(record.get("config") or {}, run["suite"])
         for hint in run_hints(last, lambda key, record=record: history(record, key), episodes):
             lines.append(f"| {who} | {hint} |")
     if len(lines) == 2:
@@ -146,8 +146,11 @@ HINTS_CAPTION = (
 def scoring_note(records: dict[str, dict], runs: pd.DataFrame) -> str | None:
     """What one run's test success rate is a share of, and the sampling noise that alone puts on one run's cell
     (binomial, largest at 50 %); None without success-rate runs."""
-    success_runs = runs.loc[runs["suite"].isin(SUCCESS_SUITES), "run_id"]
-    counts = Counter(scored_test_episodes(records[r].get("config") or {}) for r in success_runs)
+    success_runs = runs[runs["suite"].isin(SUCCESS_SUITES)]
+    counts = Counter(
+        scored_test_episodes(records[r].get("config") or {}, suite)
+        for r, suite in zip(success_runs["run_id"], success_runs["suite"], strict=True)
+    )
     if not counts:
         return None
     known = sorted(n for n in counts if n)

@@ -120,12 +120,13 @@ def test_the_latent_section_scores_each_embedded_runs_test_latents(tmp_path: Pat
 
 def test_scoring_note_counts_the_scored_test_episodes_from_each_records_config() -> None:
     record = json.loads((ROOT / "results/small/reach/pearl/seed0.json").read_text(encoding="utf-8"))
-    assert scored_test_episodes(record["config"]) == 10  # 10 ML1 test tasks x 1 trial x 1 scored episode
+    assert scored_test_episodes(record["config"], "metaworld-ml1") == 10  # 10 test tasks x 1 trial x 1 episode
     capped = json.loads(json.dumps(record))
     capped["config"]["protocol"] |= {"max_test_tasks": 4, "num_trials": 3, "num_scored_episodes": 2}
-    assert scored_test_episodes(capped["config"]) == 4 * 3 * 2
+    assert scored_test_episodes(capped["config"], "metaworld-ml1") == 4 * 3 * 2
     del capped["config"]["suite"]["ml1_num_test_tasks"]
-    assert scored_test_episodes(capped["config"]) is None
+    assert scored_test_episodes(capped["config"], "metaworld-ml1") is None
+    assert scored_test_episodes(record["config"], "toy") is None  # a toy suite's test tasks are not ML1's count
     runs = pd.DataFrame({"run_id": ["a", "b", "c"], "suite": ["metaworld-ml1", "metaworld-ml1", "mujoco"]})
     note = scoring_note({"a": record, "b": record, "c": {}}, runs)
     assert "share of 10 scored meta-test episodes" in note

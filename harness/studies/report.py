@@ -64,10 +64,11 @@ def run_hints(metrics: Mapping[str, float], history: Any, config: Mapping[str, A
     """The end-of-run hints (`reports.hints.run_hints`): ``metrics`` the run's last values, ``history(key)`` a
     metric's (env step, value) history, ``config`` the run's config as a dict (how many test episodes an
     evaluation scores)."""
+    from harness.suites import suite_kind
     from reports.hints import run_hints as hints
     from reports.hints import scored_test_episodes
 
-    return hints(metrics, history, scored_test_episodes(config))
+    return hints(metrics, history, scored_test_episodes(config, suite_kind(config["env"])))
 
 
 def store_record(uri: str, run_id: str) -> dict[str, Any]:
